@@ -1,0 +1,398 @@
+"""explain(): counterfactual explanations of many states in one compiled program.
+
+Pipeline, each step a pure function over arrays::
+
+    states ─▶ reference output (black box or tree) ─▶ candidate leaves (ordering)
+           ─▶ per-leaf lower bounds, sorted ─▶ solve leaves in chunks until no
+              remaining leaf can beat the k-th best (branch and bound, exact)
+           ─▶ top-k distinct leaves by J ─▶ black-box verification ─▶ Explanation
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+from typing import Callable, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lmtcfe_jax.ordering import box_distance, tree_order_key
+from lmtcfe_jax.problem import (CHANGE_TOLERANCE, Constraints, LeafProblem, Weights,
+                                feasible_box, leaf_problem, lower_bound, objective)
+from lmtcfe_jax.solve import SolverOptions, leaf_curvature, output_bounds_met, solve_leaf
+from lmtcfe_jax.tree import FlatTree
+
+
+class Status(enum.IntEnum):
+    """Per-state outcome."""
+
+    OK = 0               # at least one explanation
+    NO_IMPROVEMENT = 1   # contrast mode: no changed state beats the state itself
+    INFEASIBLE = 2       # no candidate leaf satisfies the constraints
+    INVALID_INPUT = 3    # the state (or its target, or the black box at it) is not finite
+
+
+@flax.struct.dataclass
+class Explanation:
+    """Counterfactual explanations of B states, k per state (best first).
+
+    Slots without an explanation have ``valid`` False, ``leaf`` -1, ``objective`` +inf
+    and NaN states and outputs.
+
+    Attributes:
+      x_cf: (B, k, m) counterfactual states.
+      y_cf_tree: (B, k, n) the tree's output at x_cf.
+      y_cf_black_box: (B, k, n) the black box's output at x_cf, or None.
+      fidelity_gap: (B, k, n) |y_cf_tree - y_cf_black_box|, or None.
+      target_met: (B, k) bool, target mode with a black box: the black box's output at
+        x_cf is within ``target_tolerance`` output scales of the target in every output
+        (inside the output bounds when those are given), else None.
+      leaf: (B, k) int32 leaf of each counterfactual.
+      objective: (B, k) J of each counterfactual.
+      valid: (B, k) bool.
+      changed: (B, k, m) bool, features that changed.
+      status: (B,) int32, a :class:`Status`.
+      state_leaf: (B,) leaf of each state.
+      reference_output: (B, n) y at the states (black box if given, else tree).
+      target: (B, n) the target outputs in target mode, else None.
+    """
+
+    x_cf: jax.Array
+    y_cf_tree: jax.Array
+    y_cf_black_box: jax.Array | None
+    fidelity_gap: jax.Array | None
+    target_met: jax.Array | None
+    leaf: jax.Array
+    objective: jax.Array
+    valid: jax.Array
+    changed: jax.Array
+    status: jax.Array
+    state_leaf: jax.Array
+    reference_output: jax.Array
+    target: jax.Array | None
+
+
+_MODES = ("contrast", "target")
+_ORDERINGS = ("tree", "box")
+
+
+def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
+            black_box: Callable[[jax.Array], jax.Array] | None = None,
+            num_explanations: int = 1, candidates: int | str = "all", ordering: str = "tree",
+            input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
+            output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
+            target_tolerance: float = 0.05, state_chunk: int = 64, leaf_chunk: int = 8,
+            solver: SolverOptions = SolverOptions()) -> Explanation:
+    r"""Counterfactual explanations of a batch of states through a linear model tree.
+
+    Minimises, over the candidate leaves and the points x' of each leaf's box,
+
+    * contrast ("what if"): :math:`J = \sum_j w_j|x'_j-x_j| - \alpha\sum_i v_i(y'_i-y_i)^2
+      + \lambda\|x'-x\|_0`, y the reference output at x;
+    * target ("why not Y"): :math:`J = \sum_j w_j|x'_j-x_j| + \beta\sum_i v_i(y'_i-Y_i)^2
+      + \lambda\|x'-x\|_0`;
+
+    with y' the leaf's linear model at x', :math:`w_j = 1/\text{feature\_scale}_j`,
+    :math:`v_i = 1/\text{output\_scale}_i^2`, subject to the input bounds, output bounds
+    and immutable features. In contrast mode a counterfactual must change a feature and
+    beat the state itself (J below J(x) in its own leaf, 0 without a black box).
+
+    Args:
+      tree: the surrogate.
+      states: (B, m) states x.
+      mode: "contrast" or "target".
+      target: (n,) or (B, n) target outputs Y (target mode only).
+      black_box: jit-able function (B, m) -> (B, n): gives the reference output y and
+        verifies every counterfactual.
+      num_explanations: k, the number of distinct leaves' solutions returned per state.
+      candidates: "all" (exact over the tree) or K, the number of leaves taken from
+        ``ordering``.
+      ordering: "tree" (the paper's tree distance) or "box" (weighted L1 to the box).
+      input_bounds: (lower (m,), upper (m,)), default the tree's data bounds. Contrast
+        mode needs them finite.
+      output_bounds: (lower (n,), upper (n,)) on y', +-inf where open.
+      immutable: feature indices or a (m,) bool mask of features that must not change.
+      feature_scale, output_scale: (m,), (n,) default the tree's.
+      alpha, beta, sparsity: the weights of the output term and of the L0 term.
+      target_tolerance: in output scales, for ``target_met``.
+      state_chunk: states solved together (memory and straggler control).
+      leaf_chunk: leaves solved per branch-and-bound step.
+      solver: :class:`SolverOptions`.
+
+    Returns:
+      An :class:`Explanation`. Works inside ``jax.jit`` with these options static and
+      ``tree``, ``states``, ``target`` and bounds traced.
+    """
+    if not isinstance(tree, FlatTree):
+        raise TypeError(f"expected tree to be a FlatTree, got {type(tree).__name__}")
+    m, n, L = tree.num_features, tree.num_outputs, tree.num_leaves
+    if mode not in _MODES:
+        raise ValueError(f"unknown mode {mode!r}, expected one of {_MODES}")
+    if ordering not in _ORDERINGS:
+        raise ValueError(f"unknown ordering {ordering!r}, expected one of {_ORDERINGS}")
+    states = _as_float_array("states", states)
+    if states.ndim != 2 or states.shape[1] != m:
+        raise ValueError(f"expected states of shape (B, {m}), got {states.shape}")
+    if states.shape[0] == 0:
+        raise ValueError("expected at least one state, got an empty batch")
+    B = states.shape[0]
+    if candidates == "all":
+        num_candidates = L
+    elif isinstance(candidates, (int, np.integer)) and not isinstance(candidates, bool) and candidates >= 1:
+        num_candidates = min(int(candidates), L)
+    else:
+        raise ValueError(f"expected candidates to be 'all' or a positive int, got {candidates!r}")
+    if not (isinstance(num_explanations, (int, np.integer)) and 1 <= num_explanations <= num_candidates):
+        raise ValueError(f"expected num_explanations in 1..{num_candidates} (the candidate leaves), got {num_explanations!r}")
+    for name, value in (("alpha", alpha), ("beta", beta), ("sparsity", sparsity),
+                        ("target_tolerance", target_tolerance)):
+        if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
+            raise ValueError(f"expected {name} to be a finite number >= 0, got {value!r}")
+    if mode == "target":
+        if target is None:
+            raise ValueError(f"target mode needs a target of shape ({n},) or ({B}, {n})")
+        target = _as_float_array("target", target)
+        if target.shape == (n,):
+            target = jnp.broadcast_to(target, (B, n))
+        if target.shape != (B, n):
+            raise ValueError(f"expected target of shape ({n},) or ({B}, {n}), got {target.shape}")
+    elif target is not None:
+        raise ValueError("target is only used in target mode; pass mode='target'")
+    if black_box is not None and not callable(black_box):
+        raise TypeError(f"expected black_box to be a callable (B, m) -> (B, n), got {type(black_box).__name__}")
+
+    in_lower, in_upper = _bounds("input_bounds", input_bounds, m, tree.data_lower, tree.data_upper)
+    if mode == "contrast" and _is_concrete(in_lower) and not (
+            np.all(np.isfinite(in_lower)) and np.all(np.isfinite(in_upper))):
+        raise ValueError("contrast mode maximises the output change, so it needs finite input_bounds")
+    output_bounded = output_bounds is not None
+    out_lower, out_upper = _bounds("output_bounds", output_bounds, n,
+                                   jnp.full(n, -jnp.inf), jnp.full(n, jnp.inf))
+    cons = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m))
+    f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
+    o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
+    state_chunk = max(1, min(int(state_chunk), B))
+    return _explain(tree, states, target, cons, f_scale, o_scale,
+                    jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity),
+                    black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
+                    sparse=sparsity > 0, num_explanations=int(num_explanations),
+                    num_candidates=num_candidates, ordering=ordering,
+                    target_tolerance=float(target_tolerance), state_chunk=state_chunk,
+                    leaf_chunk=int(leaf_chunk), solver=solver)
+
+
+@functools.partial(jax.jit, static_argnames=(
+    "black_box", "contrast", "output_bounded", "sparse", "num_explanations", "num_candidates",
+    "ordering", "target_tolerance", "state_chunk", "leaf_chunk", "solver"))
+def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
+             black_box, contrast, output_bounded, sparse, num_explanations, num_candidates,
+             ordering, target_tolerance, state_chunk, leaf_chunk, solver) -> Explanation:
+    B, m = states.shape
+    wts = Weights(feature=1.0 / feature_scale, output=1.0 / output_scale ** 2,
+                  change_tol=CHANGE_TOLERANCE * feature_scale, quadratic=quadratic,
+                  sparsity=sparsity)
+    finite = jnp.all(jnp.isfinite(states), axis=1)
+    # Non-finite rows are solved at the data centre, then reported as invalid.
+    x = jnp.where(finite[:, None], states, (tree.data_lower + tree.data_upper) / 2)
+    state_leaf = tree.apply(x)
+    y_ref = tree.predict(x) if black_box is None else _call_black_box(black_box, x, tree.num_outputs)
+    r = y_ref if contrast else target
+    finite = finite & jnp.all(jnp.isfinite(y_ref), axis=1) & jnp.all(jnp.isfinite(r), axis=1)
+    r = jnp.where(finite[:, None], r, 0.0)
+    curvature = leaf_curvature(tree.coef, wts.output)
+
+    cand = _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)
+    # J(x) in its own leaf: a contrast counterfactual must beat it.
+    self_e = tree.predict_leaf(x, state_leaf) - r
+    j_self = jnp.where(contrast, quadratic * jnp.sum(wts.output * self_e * self_e, axis=1), jnp.inf)
+
+    solve_state = functools.partial(
+        _solve_state, tree, cons=cons, wts=wts, curvature=curvature,
+        num_explanations=num_explanations, leaf_chunk=leaf_chunk, solver=solver,
+        contrast=contrast, output_bounded=output_bounded, sparse=sparse)
+    x_cf, leaf, obj, any_feasible = _map_chunks(
+        jax.vmap(solve_state), (x, r, cand, j_self), state_chunk)
+
+    valid = jnp.isfinite(obj) & finite[:, None]
+    status = jnp.where(~finite, Status.INVALID_INPUT,
+                       jnp.where(valid[:, 0], Status.OK,
+                                 jnp.where(any_feasible & contrast, Status.NO_IMPROVEMENT,
+                                           Status.INFEASIBLE))).astype(jnp.int32)
+    nan = jnp.float32(jnp.nan)
+    x_cf = jnp.where(valid[..., None], x_cf, nan)
+    leaf = jnp.where(valid, leaf, -1)
+    obj = jnp.where(valid, obj, jnp.inf)
+    y_cf_tree = jnp.where(valid[..., None], tree.predict_leaf(x_cf, jnp.maximum(leaf, 0)), nan)
+    changed = valid[..., None] & (jnp.abs(x_cf - states[:, None, :]) > wts.change_tol)
+
+    y_cf_bb = gap = met = None
+    if black_box is not None:
+        k = num_explanations
+        safe = jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(B * k, m)
+        y_cf_bb = _call_black_box(black_box, safe, tree.num_outputs).reshape(B, k, -1)
+        y_cf_bb = jnp.where(valid[..., None], y_cf_bb, nan)
+        gap = jnp.abs(y_cf_tree - y_cf_bb)
+        if not contrast:
+            if output_bounded:
+                tol = 1e-5 * output_scale
+                inside = (y_cf_bb >= cons.output_lower - tol) & (y_cf_bb <= cons.output_upper + tol)
+            else:
+                inside = jnp.abs(y_cf_bb - target[:, None, :]) <= target_tolerance * output_scale
+            met = valid & jnp.all(inside, axis=-1)
+    return Explanation(
+        x_cf=x_cf, y_cf_tree=y_cf_tree, y_cf_black_box=y_cf_bb, fidelity_gap=gap,
+        target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, valid=valid,
+        changed=changed, status=status, state_leaf=state_leaf, reference_output=y_ref,
+        target=None if contrast else target)
+
+
+def _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
+    """(B, K) leaves to search per state, nearest first by the chosen ordering."""
+    L = tree.num_leaves
+    if num_candidates == L:
+        return jnp.broadcast_to(jnp.arange(L, dtype=jnp.int32), (x.shape[0], L))
+    if ordering == "tree":
+        key = jnp.where(tree.leaf_mask[None, :], tree_order_key(tree, state_leaf),
+                        jnp.iinfo(jnp.int32).max)
+    else:
+        boxes = jax.vmap(lambda l, xi: feasible_box(tree, l, xi, cons), (0, None))
+        lower, upper, ok = jax.vmap(lambda xi: boxes(jnp.arange(L), xi))(x)
+        key = jnp.where(ok, box_distance(x, lower, upper, wts.feature), jnp.inf)
+    # top_k keeps the lower index first among equal keys.
+    _, idx = jax.lax.top_k(-key.astype(jnp.float32), num_candidates)
+    return idx.astype(jnp.int32)
+
+
+def _solve_state(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanations,
+                 leaf_chunk, solver, contrast, output_bounded, sparse):
+    """Branch and bound over one state's candidate leaves: leaves sorted by a lower bound
+    on J, solved ``leaf_chunk`` at a time until the next bound cannot beat the k-th best.
+    Returns x_cf (k, m), leaf (k,), J (k,), any leaf feasible ()."""
+    k, P = num_explanations, leaf_chunk
+    probs = jax.vmap(leaf_problem, (None, 0, None, None, None))(tree, cand, x, r, cons)
+    bound = jax.vmap(lower_bound, (0, None))(probs, wts)
+    order = jnp.argsort(bound)
+    K = cand.shape[0]
+    chunks = -(-K // P)
+    pad = chunks * P - K
+    bound = jnp.pad(bound[order], (0, pad), constant_values=jnp.inf)
+    probs = jax.tree_util.tree_map(lambda a: _pad_rows(a[order], pad), probs)
+    leaves = _pad_rows(cand[order], pad)
+    # In contrast mode nothing at or above J(x) counts.
+    ceiling = jnp.where(contrast, j_self, jnp.inf)
+
+    def cond(carry):
+        c, best_j, _, _ = carry
+        next_bound = jax.lax.dynamic_index_in_dim(bound, c * P, keepdims=False)
+        return (c < chunks) & (next_bound < jnp.minimum(best_j[k - 1], ceiling))
+
+    def body(carry):
+        c, best_j, best_x, best_leaf = carry
+        sl = lambda a: jax.lax.dynamic_slice_in_dim(a, c * P, P)
+        sub: LeafProblem = jax.tree_util.tree_map(sl, probs)
+        sub_leaf = sl(leaves)
+        x_new = jax.vmap(solve_leaf, (0, None, 0, None, None, None, None))(
+            sub, wts, curvature[sub_leaf], solver, contrast, output_bounded, sparse)
+        j = jax.vmap(objective, (0, 0, None))(sub, x_new, wts)
+        e = sub.e0 + jnp.einsum("pnm,pm->pn", sub.coef, x_new - sub.x)
+        ok = sub.feasible & jnp.isfinite(sl(bound)) & jax.vmap(output_bounds_met, (0, None, 0))(sub, wts, e)
+        if contrast:
+            ok = ok & jnp.any(jnp.abs(x_new - x) > wts.change_tol, axis=-1) & (j < ceiling)
+        j = jnp.where(ok, j, jnp.inf)
+        all_j = jnp.concatenate([best_j, j])
+        all_x = jnp.concatenate([best_x, x_new])
+        all_leaf = jnp.concatenate([best_leaf, sub_leaf])
+        neg, top = jax.lax.top_k(-all_j, k)
+        return c + 1, -neg, all_x[top], all_leaf[top]
+
+    init = (jnp.int32(0), jnp.full((k,), jnp.inf), jnp.zeros((k, x.shape[0]), x.dtype),
+            jnp.full((k,), -1, jnp.int32))
+    _, best_j, best_x, best_leaf = jax.lax.while_loop(cond, body, init)
+    return best_x, best_leaf, best_j, jnp.isfinite(bound[0])
+
+
+def _pad_rows(a, pad):
+    return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0) if pad else a
+
+
+def _map_chunks(fn, args, chunk):
+    """fn over the leading axis in chunks of ``chunk`` rows (padded), sequentially."""
+    B = args[0].shape[0]
+    num = -(-B // chunk)
+    pad = num * chunk - B
+    padded = [_pad_rows(a, pad).reshape((num, chunk) + a.shape[1:]) for a in args]
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(padded))
+    return jax.tree_util.tree_map(lambda a: a.reshape((num * chunk,) + a.shape[2:])[:B], out)
+
+
+def _call_black_box(black_box, x, n):
+    y = jnp.asarray(black_box(x), jnp.float32)
+    if y.ndim == 1 and n == 1:
+        y = y[:, None]
+    if y.shape != (x.shape[0], n):
+        raise ValueError(f"expected black_box to map ({x.shape[0]}, {x.shape[1]}) states to "
+                         f"({x.shape[0]}, {n}) outputs, got {y.shape}")
+    return y
+
+
+def _is_concrete(a) -> bool:
+    return not isinstance(a, jax.core.Tracer)
+
+
+def _as_float_array(name, a):
+    if isinstance(a, jax.core.Tracer):
+        if not jnp.issubdtype(a.dtype, jnp.floating):
+            raise TypeError(f"expected {name} to be a float array, got dtype {a.dtype}")
+        return a.astype(jnp.float32)
+    arr = np.asarray(a)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"expected {name} to be a numeric array, got dtype {arr.dtype}")
+    return jnp.asarray(arr, jnp.float32)
+
+
+def _bounds(name, bounds, size, default_lower, default_upper):
+    if bounds is None:
+        return jnp.asarray(default_lower, jnp.float32), jnp.asarray(default_upper, jnp.float32)
+    if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
+        raise ValueError(f"expected {name} as a pair (lower ({size},), upper ({size},))")
+    lower, upper = (_as_float_array(name, b) for b in bounds)
+    if lower.shape == ():
+        lower = jnp.full(size, lower)
+    if upper.shape == ():
+        upper = jnp.full(size, upper)
+    if lower.shape != (size,) or upper.shape != (size,):
+        raise ValueError(f"expected {name} lower and upper of shape ({size},), got {lower.shape} and {upper.shape}")
+    if _is_concrete(lower) and _is_concrete(upper):
+        lo, hi = np.asarray(lower), np.asarray(upper)
+        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+            raise ValueError(f"{name} contain NaN")
+        if np.any(lo > hi):
+            raise ValueError(f"{name}: lower exceeds upper at index {np.flatnonzero(lo > hi).tolist()}")
+    return lower, upper
+
+
+def _scale(name, scale, size, default):
+    if scale is None:
+        return default
+    scale = _as_float_array(name, scale)
+    if scale.shape != (size,):
+        raise ValueError(f"expected {name} of shape ({size},), got {scale.shape}")
+    if _is_concrete(scale) and not np.all(np.isfinite(scale) & (np.asarray(scale) > 0)):
+        raise ValueError(f"expected {name} to be positive and finite, got {np.asarray(scale)}")
+    return scale
+
+
+def _immutable_mask(immutable, m) -> jax.Array:
+    if immutable is None:
+        return jnp.zeros(m, bool)
+    arr = np.asarray(immutable)
+    if arr.dtype == bool:
+        if arr.shape != (m,):
+            raise ValueError(f"expected an immutable mask of shape ({m},), got {arr.shape}")
+        return jnp.asarray(arr)
+    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer) or np.any((arr < 0) | (arr >= m)):
+        raise ValueError(f"expected immutable feature indices in 0..{m - 1} or a ({m},) bool mask, got {immutable!r}")
+    return jnp.zeros(m, bool).at[arr].set(True)

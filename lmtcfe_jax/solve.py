@@ -1,0 +1,243 @@
+"""Per-leaf solvers of the counterfactual problem (see :mod:`lmtcfe_jax.problem`).
+
+Each solver takes one :class:`LeafProblem` (unbatched) and returns a point of the leaf's
+feasible box; ``explain`` vmaps them over candidate leaves and states.
+
+* Contrast mode without output bounds maximises a convex function minus a separable
+  L1/L0 cost, so on every orthant piece of the box J is concave and its minimum is a
+  vertex whose coordinates are each ``x_j``, the lower or the upper bound.
+  :func:`vertex_enumeration` tries all ``3^m`` such points (exact);
+  :func:`vertex_search` does exact coordinate-wise moves between them from several
+  starts (for larger ``m``).
+* Target mode (convex without sparsity) and contrast mode with output bounds use
+  :func:`proximal_gradient`: FISTA with the exact proximal operator of the box, L1 and
+  L0 terms, output bounds through an augmented Lagrangian, and a final Dykstra
+  projection onto box and output bounds.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lmtcfe_jax.problem import LeafProblem, Weights, objective
+
+
+class SolverOptions(NamedTuple):
+    """Static solver settings (hashable)."""
+
+    max_enumeration_dim: int = 6   # enumerate 3^m vertices up to this m
+    search_sweeps: int = 4         # coordinate sweeps of vertex_search
+    iterations: int = 300          # proximal-gradient steps in all
+    lagrangian_rounds: int = 5     # augmented-Lagrangian multiplier updates (output bounds)
+    projection_cycles: int = 50    # Dykstra cycles onto box and output bounds
+
+
+def _vertex_choices(p: LeafProblem, wts: Weights):
+    """Each coordinate's three candidate values (m, 3): lower, x (clipped), upper, and
+    their separable cost w|dx| + lambda [dx != 0]."""
+    values = jnp.stack([p.lower, jnp.clip(p.x, p.lower, p.upper), p.upper], axis=1)
+    dx = values - p.x[:, None]
+    cost = (wts.feature[:, None] * jnp.abs(dx)
+            + wts.sparsity * (jnp.abs(dx) > wts.change_tol[:, None]))
+    return values, dx, cost
+
+
+def vertex_enumeration(p: LeafProblem, wts: Weights) -> jax.Array:
+    """Exact minimiser of J over the 3^m candidate vertices: (m,)."""
+    values, dx, cost = _vertex_choices(p, wts)
+    m = values.shape[0]
+    total = jnp.zeros((1,), cost.dtype)
+    e = p.e0[None, :]                                              # (V, n)
+    for j in range(m):  # mixed-radix outer sums: vertex index = sum_j digit_j 3^(m-1-j)
+        total = (total[:, None] + cost[j][None, :]).reshape(-1)
+        step = dx[j][:, None] * p.coef[:, j][None, :]               # (3, n)
+        e = (e[:, None, :] + step[None, :, :]).reshape(-1, e.shape[-1])
+    score = total + wts.quadratic * jnp.sum(wts.output * e * e, axis=-1)
+    best = jnp.argmin(score)
+    digits = (best // (3 ** np.arange(m - 1, -1, -1))) % 3
+    return values[jnp.arange(m), digits]
+
+
+def vertex_search(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
+    """Coordinate-wise exact moves between candidate vertices, from the state and from
+    the vertices that push each output furthest up or down: (m,)."""
+    values, dx, cost = _vertex_choices(p, wts)
+    m = values.shape[0]
+    toward_upper = jnp.where(p.coef > 0, 2, 0)                      # (n, m) digit raising e_i
+    starts = jnp.concatenate([jnp.ones((1, m), jnp.int32), toward_upper,
+                              2 - toward_upper], axis=0)            # (1 + 2n, m)
+
+    def run(digits):
+        e = p.e0 + p.coef @ dx[jnp.arange(m), digits]
+
+        def move(step, carry):
+            digits, e = carry
+            j = step % m
+            e_options = e[None, :] + (dx[j] - dx[j, digits[j]])[:, None] * p.coef[:, j][None, :]
+            score = cost[j] + wts.quadratic * jnp.sum(wts.output * e_options * e_options, axis=-1)
+            choice = jnp.argmin(score)
+            return digits.at[j].set(choice), e_options[choice]
+
+        digits, e = jax.lax.fori_loop(0, sweeps * m, move, (digits, e))
+        score = jnp.sum(cost[jnp.arange(m), digits]) + wts.quadratic * jnp.sum(wts.output * e * e)
+        return digits, score
+
+    digits, score = jax.vmap(run)(starts)
+    return values[jnp.arange(m), digits[jnp.argmin(score)]]
+
+
+def _prox(z, step, wts: Weights, sparsity, d_lower, d_upper):
+    """Exact prox of step*(w|d| + sparsity [d != 0]) + box indicator, per coordinate."""
+    u = jnp.clip(jnp.sign(z) * jnp.maximum(jnp.abs(z) - step * wts.feature, 0.0), d_lower, d_upper)
+    cost_u = (u - z) ** 2 / (2 * step) + wts.feature * jnp.abs(u) + sparsity * (jnp.abs(u) > wts.change_tol)
+    keep = (d_lower <= 0) & (d_upper >= 0) & (z * z / (2 * step) <= cost_u)
+    return jnp.where(keep, 0.0, u)
+
+
+def leaf_curvature(coef: jax.Array, output_weight: jax.Array, iterations: int = 30) -> jax.Array:
+    """Largest eigenvalue of C^T diag(v) C per leaf, by power iteration on the n x n form
+    diag(v)^1/2 C C^T diag(v)^1/2, scaled up 5% so 1/L steps stay safe. coef: (L, n, m)."""
+    a = coef * jnp.sqrt(output_weight)[None, :, None]
+    gram = jnp.einsum("lim,ljm->lij", a, a)                        # (L, n, n)
+    vec = jnp.ones(gram.shape[:2], gram.dtype)
+
+    def power(_, vec):
+        vec = jnp.einsum("lij,lj->li", gram, vec)
+        return vec / (jnp.linalg.norm(vec, axis=-1, keepdims=True) + 1e-30)
+
+    vec = jax.lax.fori_loop(0, iterations, power, vec)
+    rayleigh = jnp.einsum("li,lij,lj->l", vec, gram, vec)
+    frobenius = jnp.sqrt(jnp.sum(gram * gram, axis=(1, 2)))
+    return jnp.minimum(1.05 * rayleigh + 1e-12, frobenius + 1e-12)
+
+
+def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_start: jax.Array,
+                      opts: SolverOptions, output_bounded: bool, sparse: bool) -> jax.Array:
+    """Accelerated proximal gradient on d = x' - x from ``x_start`` (m,): (m,).
+
+    The smooth part is q sum_i v_i e_i^2 plus, with output bounds, the augmented
+    Lagrangian (rho/2) sum_i v_i [max(0, e_i - hi_i + mu_i/rho)^2 + ...]. The nonsmooth
+    part (L1, box, and the L0 term when ``sparse``) has an exact separable prox.
+    Momentum is used while J is convex (q > 0, L0 left out); otherwise plain proximal
+    gradient, a descent method.
+    """
+    sparsity = wts.sparsity if sparse else 0.0
+    d_lower, d_upper = p.lower - p.x, p.upper - p.x
+    rho = 10.0 * jnp.maximum(jnp.abs(wts.quadratic), 1.0) if output_bounded else 0.0
+    lipschitz = (2 * jnp.abs(wts.quadratic) + rho) * curvature + 1e-12
+    step = 1.0 / lipschitz
+    rounds = opts.lagrangian_rounds if output_bounded else 1
+    per_round = max(opts.iterations // rounds, 1)
+    accelerate = (wts.quadratic > 0) & (not sparse)
+
+    def grad(d, mu_lo, mu_hi):
+        e = p.e0 + p.coef @ d
+        g_e = 2 * wts.quadratic * wts.output * e
+        if output_bounded:
+            over = jnp.maximum(0.0, e - p.e_upper + mu_hi / rho)
+            under = jnp.maximum(0.0, p.e_lower - e + mu_lo / rho)
+            g_e = g_e + rho * wts.output * (over - under)
+        return p.coef.T @ g_e
+
+    def fista_round(carry, _):
+        d, mu_lo, mu_hi = carry
+
+        def body(k, state):
+            d, y, t = state
+            d_new = _prox(y - step * grad(y, mu_lo, mu_hi), step, wts, sparsity, d_lower, d_upper)
+            t_new = (1 + jnp.sqrt(1 + 4 * t * t)) / 2
+            momentum = jnp.where(accelerate, (t - 1) / t_new, 0.0)
+            # Adaptive restart (O'Donoghue & Candes) when the step goes uphill.
+            restart = jnp.sum((y - d_new) * (d_new - d)) > 0
+            momentum = jnp.where(restart, 0.0, momentum)
+            t_new = jnp.where(restart, 1.0, t_new)
+            return d_new, d_new + momentum * (d_new - d), t_new
+
+        d, _, _ = jax.lax.fori_loop(0, per_round, body, (d, d, jnp.ones((), d.dtype)))
+        if output_bounded:
+            e = p.e0 + p.coef @ d
+            mu_hi = jnp.maximum(0.0, mu_hi + rho * (e - p.e_upper))
+            mu_lo = jnp.maximum(0.0, mu_lo + rho * (p.e_lower - e))
+        return (d, mu_lo, mu_hi), None
+
+    n = p.e0.shape[0]
+    zeros = jnp.zeros((n,), p.e0.dtype)
+    (d, _, _), _ = jax.lax.scan(fista_round, (x_start - p.x, zeros, zeros), None, length=rounds)
+    x_new = _snap(p, wts, d)
+    if output_bounded:
+        x_new = _project_onto_bounds(p, x_new, opts.projection_cycles)
+    return x_new
+
+
+def _snap(p: LeafProblem, wts: Weights, d: jax.Array) -> jax.Array:
+    """x + d inside the box, with coordinates that barely moved set back to x exactly."""
+    return jnp.where(jnp.abs(d) <= wts.change_tol, jnp.clip(p.x, p.lower, p.upper),
+                     jnp.clip(p.x + d, p.lower, p.upper))
+
+
+def _project_onto_bounds(p: LeafProblem, x_new: jax.Array, cycles: int) -> jax.Array:
+    """Dykstra's projection of x_new onto the box intersected with the output slabs
+    e_lower <= e0 + C (x' - x) <= e_upper, so that output bounds hold, not nearly hold."""
+    n = p.e0.shape[0]
+
+    def slab(z, i):
+        c = p.coef[i]
+        value = p.e0[i] + c @ (z - p.x)
+        target = jnp.clip(value, p.e_lower[i], p.e_upper[i])
+        return z + (target - value) * c / (c @ c + 1e-30)
+
+    def cycle(_, state):
+        z, increments = state  # increments: (n + 1, m), the last for the box
+        new_increments = []
+        for i in range(n):
+            y = z + increments[i]
+            z = slab(y, i)
+            new_increments.append(y - z)
+        y = z + increments[n]
+        z = jnp.clip(y, p.lower, p.upper)
+        new_increments.append(y - z)
+        return z, jnp.stack(new_increments)
+
+    z, _ = jax.lax.fori_loop(0, cycles, cycle, (x_new, jnp.zeros((n + 1,) + x_new.shape, x_new.dtype)))
+    return jnp.clip(z, p.lower, p.upper)
+
+
+def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverOptions,
+               contrast: bool, output_bounded: bool, sparse: bool) -> jax.Array:
+    """Best point found in one leaf: (m,). Dispatches on the static problem structure."""
+    m = p.x.shape[0]
+    nearest = jnp.clip(p.x, p.lower, p.upper)
+    if contrast:
+        vertex = (vertex_enumeration(p, wts) if m <= opts.max_enumeration_dim
+                  else vertex_search(p, wts, opts.search_sweeps))
+        if not output_bounded:
+            return vertex
+        # Nonconvex with output bounds: descend from the best vertex and from the state.
+        starts = (vertex, nearest)
+    elif sparse:
+        # L0 makes the problem nonconvex: descend from the state and from the L1 optimum.
+        starts = (nearest, proximal_gradient(p, wts, curvature, nearest, opts, output_bounded, False))
+    else:
+        starts = (nearest,)
+    candidates = [proximal_gradient(p, wts, curvature, s, opts, output_bounded, sparse)
+                  for s in starts]
+    if not contrast and sparse:
+        candidates.append(starts[1])
+    scores = jnp.stack([_penalised(p, wts, c) for c in candidates])
+    return jnp.stack(candidates)[jnp.argmin(scores)]
+
+
+def _penalised(p: LeafProblem, wts: Weights, x_new: jax.Array) -> jax.Array:
+    """J, or +inf where output bounds are violated beyond tolerance."""
+    e = p.e0 + p.coef @ (x_new - p.x)
+    return jnp.where(output_bounds_met(p, wts, e), objective(p, x_new, wts), jnp.inf)
+
+
+def output_bounds_met(p: LeafProblem, wts: Weights, e: jax.Array) -> jax.Array:
+    """Output bounds hold to 1e-5 output scales (float32 rounding)."""
+    tol = 1e-5 / jnp.sqrt(wts.output)
+    return jnp.all((e >= p.e_lower - tol) & (e <= p.e_upper + tol))
