@@ -1,0 +1,454 @@
+"""Best-first growth of multi-output linear model trees from binned sufficient statistics.
+
+Every candidate split of a node is scored at once: the node's samples are binned per split
+feature (``n_thresholds`` quantile cut points, fixed for the whole fit), each bin holds the
+moments of ``z = [x_linear, 1]`` and ``y`` (``sum z zᵀ``, ``sum z yᵀ``, ``sum y²``), and
+cumulative sums over the bins give the moments of the left and right side of every
+threshold. Each side's ridge solution and squared error follow in closed form from a
+``p × p`` solve (``p`` = linear features + 1), so the cost of a node is one pass over its
+samples plus ``2 · features · thresholds`` tiny solves, whatever the number of thresholds.
+
+The moments are accumulated in float64 (features and outputs are standardised first), so
+the squared errors, which are differences of large sums, keep their precision deep in the
+tree. Only the smaller child of a split is binned; the larger child's moments are the
+parent's minus the smaller's. Arrays passed to the compiled programs are padded to a
+power-of-two number of samples, so a whole fit compiles a handful of programs, not one per
+node.
+"""
+
+from __future__ import annotations
+
+import functools
+import heapq
+import numbers
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils.validation import check_is_fitted
+
+from lmtcfe_jax.tree import FlatTree
+
+try:  # scikit-learn >= 1.6
+    from sklearn.utils.validation import validate_data as _validate_data
+except ImportError:  # scikit-learn 1.5
+    def _validate_data(estimator, *args, **kwargs):
+        return estimator._validate_data(*args, **kwargs)
+
+_MIN_BUCKET = 256
+_UNROLL_MAX_P = 12  # beyond this many linear features, use the library solve (compile time)
+
+
+class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
+    """A multi-output linear model tree grown best-first.
+
+    Each leaf holds one ridge-regularised linear model of all outputs (the intercept is not
+    regularised). Growth repeatedly splits the leaf whose best split lowers the total
+    weighted squared error most, and stops at ``max_leaves`` leaves, when no leaf can split
+    within ``max_depth`` and ``min_samples_leaf``, or when no split lowers the error.
+    Candidate thresholds of each feature are its ``n_thresholds`` quantiles over the whole
+    training data; a sample goes left iff ``x[feature] <= threshold``.
+
+    Ordered feature groups (the ordered feature splitting of Gjærum et al. 2021): with
+    ``feature_groups=[g0, g1, ...]`` only features in the groups are split on, and a node
+    splits on the best split of the *first* group ``g_k`` whose best split lowers the
+    node's squared error by at least ``group_gain_fraction`` times that error. If no group
+    reaches that fraction, the node takes the best split over all groups (so the order is a
+    preference for splits that matter, and small refinements still follow the error). The
+    leaf's priority in best-first growth is the gain of the split so chosen.
+
+    Parameters:
+      max_leaves: int >= 1, the leaf budget.
+      max_depth: int >= 0 or None (unbounded).
+      min_samples_leaf: int >= 1, the fewest training samples in a leaf.
+      n_thresholds: int >= 1, candidate thresholds per feature (quantiles).
+      ridge: float >= 0, L2 penalty on the coefficients of standardised features.
+      output_weights: None or (n_outputs,) positive weights of each output's squared error,
+        in the outputs' units; None weighs each output by the inverse of its variance
+        (standardised outputs).
+      split_features: None (all) or feature indices that may be split on.
+      linear_features: None (all) or feature indices used by the leaf models.
+      feature_groups: None or a sequence of sequences of feature indices (see above);
+        overrides ``split_features``.
+      group_gain_fraction: float in [0, 1], the fraction of a node's error the first
+        group's split must remove to be preferred.
+
+    Fitted attributes: ``children_left_, children_right_, feature_, threshold_`` (nodes,
+    scikit-learn conventions), ``coef_`` (nodes, n_outputs, n_features) and
+    ``intercept_`` (nodes, n_outputs) of the leaf models in the data's units,
+    ``node_samples_`` (nodes,), ``n_leaves_``, ``depth_``, ``data_lower_, data_upper_``
+    (n_features,), ``output_scale_`` (n_outputs,), ``n_features_in_``, ``n_outputs_``.
+    """
+
+    def __init__(self, max_leaves=32, max_depth=None, min_samples_leaf=5, n_thresholds=32,
+                 ridge=1e-6, output_weights=None, split_features=None, linear_features=None,
+                 feature_groups=None, group_gain_fraction=0.01):
+        self.max_leaves = max_leaves
+        self.max_depth = max_depth
+        self.min_samples_leaf = min_samples_leaf
+        self.n_thresholds = n_thresholds
+        self.ridge = ridge
+        self.output_weights = output_weights
+        self.split_features = split_features
+        self.linear_features = linear_features
+        self.feature_groups = feature_groups
+        self.group_gain_fraction = group_gain_fraction
+
+    def _more_tags(self):
+        return {"multioutput": True, "requires_y": True}
+
+    # -------------------------------------------------------------------- fit
+    def fit(self, X, y):
+        """Grow the tree. X: (samples, features); y: (samples,) or (samples, outputs)."""
+        X, y = _validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        y = np.asarray(y, np.float64)
+        self._y_1d = y.ndim == 1
+        Y = y.reshape(len(y), -1)
+        num, m = X.shape
+        self._check_params(num, m, Y.shape[1])
+        linear = _feature_list(self.linear_features, m, "linear_features")
+        groups = self._groups(m)
+        split = sorted({f for g in groups for f in g})
+
+        # Standardise: features by mean/std, outputs by weight; the fit minimises
+        # sum_j w_j (y_j - f_j)^2, i.e. the plain squared error of Ys.
+        x_mean = X[:, linear].mean(axis=0)
+        x_std = _nonzero(X[:, linear].std(axis=0))
+        y_mean = Y.mean(axis=0)
+        if self.output_weights is None:
+            y_scale = _nonzero(Y.std(axis=0))
+        else:
+            y_scale = 1.0 / np.sqrt(np.asarray(self.output_weights, np.float64))
+        Z = np.concatenate([(X[:, linear] - x_mean) / x_std, np.ones((num, 1))], axis=1)
+        Ys = (Y - y_mean) / y_scale
+
+        cuts = _quantile_cuts(X[:, split], self.n_thresholds)  # (ms, T)
+        bins = np.stack([np.searchsorted(cuts[j], X[:, f], side="left")
+                         for j, f in enumerate(split)], axis=1).astype(np.int32)
+        group_mask = np.array([[f in g for f in split] for g in groups], bool)  # (G, ms)
+
+        grown = _grow(Z, Ys, bins, cuts, group_mask, max_leaves=self.max_leaves,
+                      max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
+                      ridge=float(self.ridge), group_gain_fraction=float(self.group_gain_fraction))
+        left, right, node_feature, node_bin, totals, counts, depths = grown
+
+        # Leaf models in standardised units, then mapped back to the data's units.
+        w = _ridge_numpy(totals, len(linear) + 1, Y.shape[1], float(self.ridge))  # (N, p, n)
+        w_lin = w[:, :-1, :] / x_std[None, :, None]  # (N, q, n)
+        coef = np.zeros((len(left), Y.shape[1], m))
+        coef[:, :, linear] = np.transpose(w_lin, (0, 2, 1)) * y_scale[None, :, None]
+        intercept = (w[:, -1, :] - np.einsum("q,Nqn->Nn", x_mean, w_lin)) * y_scale + y_mean
+        is_leaf = left == -1
+        coef[~is_leaf] = 0.0
+        intercept[~is_leaf] = 0.0
+
+        split = np.asarray(split)
+        self.children_left_ = left
+        self.children_right_ = right
+        self.feature_ = np.where(is_leaf, -2, split[np.maximum(node_feature, 0)])
+        self.threshold_ = np.where(
+            is_leaf, -2.0, cuts[np.maximum(node_feature, 0), np.maximum(node_bin, 0)])
+        self.coef_ = coef
+        self.intercept_ = intercept
+        self.node_samples_ = counts
+        self.n_leaves_ = int(is_leaf.sum())
+        self.depth_ = int(depths.max())
+        self.n_outputs_ = Y.shape[1]
+        self.data_lower_ = X.min(axis=0)
+        self.data_upper_ = X.max(axis=0)
+        self.output_scale_ = y_scale
+        return self
+
+    def _check_params(self, num, m, n):
+        def integer(name, low, allow_none=False):
+            value = getattr(self, name)
+            if value is None and allow_none:
+                return
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}"
+                                 f"{' or None' if allow_none else ''}, got {value!r}")
+        integer("max_leaves", 1)
+        integer("max_depth", 0, allow_none=True)
+        integer("min_samples_leaf", 1)
+        integer("n_thresholds", 1)
+        if not (isinstance(self.ridge, numbers.Real) and np.isfinite(self.ridge) and self.ridge >= 0):
+            raise ValueError(f"ridge must be a finite number >= 0, got {self.ridge!r}")
+        if not (isinstance(self.group_gain_fraction, numbers.Real)
+                and 0 <= self.group_gain_fraction <= 1):
+            raise ValueError(f"group_gain_fraction must be in [0, 1], got {self.group_gain_fraction!r}")
+        if num < self.min_samples_leaf:
+            raise ValueError(f"got {num} sample(s), fewer than min_samples_leaf={self.min_samples_leaf}")
+        if self.output_weights is not None:
+            w = np.asarray(self.output_weights, np.float64)
+            if w.shape != (n,) or not np.all(np.isfinite(w) & (w > 0)):
+                raise ValueError(f"output_weights must be {n} positive finite weights (one per "
+                                 f"output), got {self.output_weights!r}")
+
+    def _groups(self, m) -> list[list[int]]:
+        if self.feature_groups is None:
+            return [_feature_list(self.split_features, m, "split_features")]
+        groups = [_feature_list(g, m, f"feature_groups[{i}]")
+                  for i, g in enumerate(self.feature_groups)]
+        if not groups:
+            raise ValueError("feature_groups must hold at least one group of feature indices")
+        return groups
+
+    # ---------------------------------------------------------------- predict
+    def apply(self, X) -> np.ndarray:
+        """Leaf node index of each sample. X: (B, features) -> (B,) int."""
+        check_is_fitted(self)
+        X = _validate_data(self, X, reset=False, dtype=np.float64)
+        return self._apply(X)
+
+    def _apply(self, X):
+        node = np.zeros(len(X), np.int64)
+        rows = np.arange(len(X))
+        for _ in range(self.depth_):
+            leaf = self.children_left_[node] == -1
+            go_left = X[rows, np.maximum(self.feature_[node], 0)] <= self.threshold_[node]
+            node = np.where(leaf, node, np.where(go_left, self.children_left_[node],
+                                                 self.children_right_[node]))
+        return node
+
+    def predict(self, X) -> np.ndarray:
+        """X: (B, features) -> (B,) if fitted on 1-d y, else (B, outputs)."""
+        check_is_fitted(self)
+        X = _validate_data(self, X, reset=False, dtype=np.float64)
+        node = self._apply(X)
+        out = np.einsum("bnm,bm->bn", self.coef_[node], X) + self.intercept_[node]
+        return out[:, 0] if self._y_1d else out
+
+    def get_depth(self) -> int:
+        check_is_fitted(self)
+        return self.depth_
+
+    def get_n_leaves(self) -> int:
+        check_is_fitted(self)
+        return self.n_leaves_
+
+    def to_flat_tree(self, *, feature_scale=None, output_scale=None) -> FlatTree:
+        """The fitted tree as a FlatTree, with the training data's bounds. feature_scale
+        defaults to the data's range per feature, output_scale to ``output_scale_`` (each
+        output's standard deviation, or ``1/sqrt(output_weights)``)."""
+        check_is_fitted(self)
+        return FlatTree.from_arrays(
+            children_left=self.children_left_, children_right=self.children_right_,
+            feature=np.maximum(self.feature_, 0), threshold=np.where(self.feature_ < 0, 0.0, self.threshold_),
+            leaf_coef=self.coef_, leaf_intercept=self.intercept_,
+            data_lower=self.data_lower_, data_upper=self.data_upper_,
+            feature_scale=feature_scale,
+            output_scale=self.output_scale_ if output_scale is None else output_scale)
+
+
+# ------------------------------------------------------------------- helpers
+def _feature_list(features, m, name) -> list[int]:
+    if features is None:
+        return list(range(m))
+    out = [int(f) for f in np.atleast_1d(np.asarray(features))]
+    if not out or any(f < 0 or f >= m for f in out) or len(set(out)) != len(out):
+        raise ValueError(f"{name} must be distinct feature indices in 0..{m - 1}, got {features!r}")
+    return out
+
+
+def _nonzero(scale):
+    return np.where(scale > 0, scale, 1.0)
+
+
+def _quantile_cuts(X, T) -> np.ndarray:
+    """(samples, ms) -> (ms, T) sorted distinct cut points per feature, taken from the data
+    values (so a threshold separates training samples exactly); unused slots are +inf,
+    which no split can use (its right side is empty). The maximum is never a cut."""
+    cuts = np.full((X.shape[1], T), np.inf)
+    q = np.arange(1, T + 1) / (T + 1)
+    for j in range(X.shape[1]):
+        values = np.unique(np.quantile(X[:, j], q, method="inverted_cdf"))
+        values = values[values < X[:, j].max()]
+        cuts[j, :len(values)] = values
+    return cuts
+
+
+def _moment_layout(p, n):
+    """Indices into the moment vector: (p, p) -> position of z_i z_j, (p, n) -> z_i y_k,
+    (n,) -> y_k². Length K = p(p+1)/2 + p n + n."""
+    iu = np.triu_indices(p)
+    zz = np.zeros((p, p), np.int32)
+    zz[iu] = np.arange(len(iu[0]))
+    zz[iu[1], iu[0]] = np.arange(len(iu[0]))
+    zy = len(iu[0]) + np.arange(p * n).reshape(p, n)
+    yy = len(iu[0]) + p * n + np.arange(n)
+    return zz, zy, yy
+
+
+def _moments(z, y):
+    """(S, p), (S, n) -> (S, K) per-sample moments in the _moment_layout order."""
+    p = z.shape[1]
+    parts = [z[:, i:i + 1] * z[:, i:] for i in range(p)]  # row-major upper triangle
+    parts.append((z[:, :, None] * y[:, None, :]).reshape(z.shape[0], -1))
+    parts.append(y * y)
+    return jnp.concatenate(parts, axis=1)
+
+
+def _histogram(z, y, bins, num_bins):
+    """Moments per bin of each split feature. z: (S, p) with zero rows for padding,
+    y: (S, n), bins: (S, ms) -> (ms, num_bins, K)."""
+    F = _moments(z, y)
+    return jnp.stack([jax.ops.segment_sum(F, bins[:, j], num_segments=num_bins)
+                      for j in range(bins.shape[1])])
+
+
+def _cholesky_solve(A, b):
+    """Solve A x = b for SPD A: (..., p, p), b: (..., p, n) -> (..., p, n). Unrolled over
+    p as elementwise arithmetic on the batch, which XLA on CPU runs far faster than batched
+    tiny factorisations."""
+    p = A.shape[-1]
+    if p > _UNROLL_MAX_P:
+        return jnp.linalg.solve(A, b)
+    L = [[None] * p for _ in range(p)]
+    for j in range(p):
+        s = A[..., j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(A[..., 0, 0]))
+        L[j][j] = jnp.sqrt(jnp.maximum(s, 1e-300))
+        for i in range(j + 1, p):
+            s = A[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(s))
+            L[i][j] = s / L[j][j]
+    u = []
+    for i in range(p):
+        s = b[..., i, :] - sum((L[i][k][..., None] * u[k] for k in range(i)), jnp.zeros_like(b[..., 0, :]))
+        u.append(s / L[i][i][..., None])
+    x = [None] * p
+    for i in reversed(range(p)):
+        s = u[i] - sum((L[k][i][..., None] * x[k] for k in range(i + 1, p)), jnp.zeros_like(u[i]))
+        x[i] = s / L[i][i][..., None]
+    return jnp.stack(x, axis=-2)
+
+
+def _fit_error(M, p, n, ridge):
+    """Ridge fits from moments M: (..., K) -> (SSE - sum y², count), each (...,).
+
+    With w = (A + R)^-1 b, the squared error is yy - 2 w·b + wᵀA w = yy - w·b - wᵀR w.
+    R = ridge on the coefficients, a tiny jitter on the intercept so empty sides stay
+    solvable (they are masked out anyway)."""
+    zz, zy, _ = _moment_layout(p, n)
+    A = M[..., zz]
+    b = M[..., zy]
+    count = A[..., p - 1, p - 1]
+    scale = jnp.maximum(count, 1.0)
+    reg = jnp.where(jnp.asarray(np.arange(p) == p - 1), 1e-9 * scale[..., None], ridge)  # (..., p)
+    w = _cholesky_solve(A + reg[..., None] * jnp.eye(p), b)
+    penalty = jnp.sum(reg[..., :p - 1, None] * w[..., :p - 1, :] ** 2, axis=(-2, -1))
+    return -jnp.sum(w * b, axis=(-2, -1)) - penalty, count
+
+
+def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
+    """Best split of each node. H: (C, ms, B, K) bin moments; group_mask: (G, ms).
+
+    Returns gain (C,), split feature position (C,), threshold bin (C,), node SSE (C,),
+    node moments (C, K)."""
+    _, _, yy = _moment_layout(p, n)
+    total = H[:, 0].sum(axis=1)  # (C, K), equal for every feature
+    left = jnp.cumsum(H, axis=2)[:, :, :-1]  # (C, ms, T, K): bins 0..t go left
+    right = total[:, None, None, :] - left
+    q_left, c_left = _fit_error(left, p, n, ridge)
+    q_right, c_right = _fit_error(right, p, n, ridge)
+    q_node, _ = _fit_error(total, p, n, ridge)
+    sse = jnp.maximum(jnp.sum(total[:, yy], axis=-1) + q_node, 0.0)
+    gain = q_node[:, None, None] - q_left - q_right
+    valid = (c_left >= min_leaf) & (c_right >= min_leaf)
+    gain = jnp.where(valid, gain, -jnp.inf)
+    feat_bin = jnp.argmax(gain, axis=2)  # (C, ms)
+    feat_gain = jnp.max(gain, axis=2)
+    group_gain = jnp.max(jnp.where(group_mask[None], feat_gain[:, None, :], -jnp.inf), axis=2)
+    qualifies = group_gain >= jnp.maximum(fraction * sse, 1e-300)[:, None]  # (C, G)
+    chosen = jnp.where(qualifies.any(axis=1), jnp.argmax(qualifies, axis=1),
+                       jnp.argmax(group_gain, axis=1))
+    # Every split feature is in some group, so "no group qualifies" allows them all.
+    allowed = jnp.where(group_mask[chosen] | ~qualifies.any(axis=1)[:, None], feat_gain, -jnp.inf)
+    feature = jnp.argmax(allowed, axis=1)
+    best_bin = jnp.take_along_axis(feat_bin, feature[:, None], axis=1)[:, 0]
+    best_gain = jnp.max(allowed, axis=1)
+    return best_gain, feature, best_bin, sse, total
+
+
+_histogram_jit = jax.jit(_histogram, static_argnames="num_bins")
+
+
+@functools.partial(jax.jit, static_argnames=("p", "n", "ridge", "min_leaf", "fraction"))
+def _child_splits(small, parent, small_is_left, group_mask, *, p, n, ridge, min_leaf, fraction):
+    """Moments and best splits of both children of a split from the smaller child's bin
+    moments (ms, B, K): the larger child's are the parent's minus the smaller's. Separate
+    from the (padded, per-size) histogram so that this program compiles once per fit."""
+    large = parent - small
+    H = jnp.where(small_is_left, jnp.stack([small, large]), jnp.stack([large, small]))
+    return H, _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction)
+
+
+def _padded(rows, *arrays):
+    size = max(_MIN_BUCKET, 1 << int(np.ceil(np.log2(max(len(rows), 1)))))
+    out = []
+    for a in arrays:
+        buf = np.zeros((size,) + a.shape[1:], a.dtype)
+        buf[:len(rows)] = a[rows]
+        out.append(buf)
+    return out
+
+
+def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_leaf, ridge,
+          group_gain_fraction):
+    """Host loop of best-first growth. Z: (N, p), Ys: (N, n), bins: (N, ms), cuts: (ms, T).
+
+    Returns per node: children_left, children_right, split feature position and bin (-1 at
+    leaves), moments (nodes, K), sample counts, depths."""
+    num, p = Z.shape
+    n = Ys.shape[1]
+    num_bins = cuts.shape[1] + 1
+    static = dict(p=p, n=n, ridge=ridge, min_leaf=min_samples_leaf, fraction=group_gain_fraction)
+    left, right, feature, tbin, moments, counts, depths = [], [], [], [], [], [], []
+    hist, samples, best, heap = {}, {}, {}, []
+
+    def add_node(H, info, c, rows, depth):
+        node = len(left)
+        gain, f, t, _, total = (np.asarray(a[c]) for a in info)
+        left.append(-1), right.append(-1), feature.append(-1), tbin.append(-1)
+        moments.append(total), counts.append(len(rows)), depths.append(depth)
+        if (np.isfinite(gain) and gain > tolerance and len(rows) >= 2 * min_samples_leaf
+                and (max_depth is None or depth < max_depth)):
+            hist[node], samples[node], best[node] = H[c], rows, (int(f), int(t))
+            heapq.heappush(heap, (-float(gain), node))
+
+    with jax.enable_x64(True):
+        group_mask = jnp.asarray(group_mask)
+        rows = np.arange(num)
+        H = _histogram_jit(*_padded(rows, Z, Ys, bins), num_bins=num_bins)
+        # The root as the "left child" of itself (the right one is empty): one program.
+        H, info = _child_splits(H, H, True, group_mask, **static)
+        info = jax.device_get(info)
+        tolerance = 1e-12 * max(float(info[3][0]), 1e-300)
+        add_node(H, info, 0, rows, 0)
+        leaves = 1
+        while heap and leaves < max_leaves:
+            _, node = heapq.heappop(heap)
+            f, t = best.pop(node)
+            rows = samples.pop(node)
+            goes_left = bins[rows, f] <= t
+            rows_left, rows_right = rows[goes_left], rows[~goes_left]
+            small_is_left = len(rows_left) <= len(rows_right)
+            small = rows_left if small_is_left else rows_right
+            small = _histogram_jit(*_padded(small, Z, Ys, bins), num_bins=num_bins)
+            H, info = _child_splits(small, hist.pop(node), small_is_left, group_mask, **static)
+            info = jax.device_get(info)
+            left[node], right[node] = len(left), len(left) + 1
+            feature[node], tbin[node] = f, t
+            add_node(H, info, 0, rows_left, depths[node] + 1)
+            add_node(H, info, 1, rows_right, depths[node] + 1)
+            leaves += 1
+    return (np.asarray(left), np.asarray(right), np.asarray(feature), np.asarray(tbin),
+            np.stack(moments), np.asarray(counts), np.asarray(depths))
+
+
+def _ridge_numpy(M, p, n, ridge):
+    """Leaf models from moments, float64: M (N, K) -> w (N, p, n), intercept unpenalised."""
+    zz, zy, _ = _moment_layout(p, n)
+    A, b = M[:, zz], M[:, zy]
+    reg = np.where(np.arange(p) == p - 1, 1e-9 * np.maximum(A[:, -1:, -1], 1.0), ridge)  # (N, p)
+    A = A + reg[:, :, None] * np.eye(p)
+    return np.linalg.solve(A, b)

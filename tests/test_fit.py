@@ -1,0 +1,159 @@
+"""LinearModelTreeRegressor: recovery of known trees, export, feature groups, bad input."""
+
+import numpy as np
+import pytest
+from sklearn.exceptions import NotFittedError
+from sklearn.utils.estimator_checks import parametrize_with_checks
+
+from lmtcfe_jax.fit import LinearModelTreeRegressor
+
+
+def _piecewise(X, t0=0.5, t1=0.3):
+    """Three linear pieces, two outputs: split x0 <= t0, then (right) x1 <= t1."""
+    x0, x1, x2 = X[:, 0], X[:, 1], X[:, 2]
+    a = 8.0 + 2.0 * x0 - x1 + 0.5 * x2  # far from b and c: the greedy root split is x0
+    b = -3.0 + 4.0 * x1 + x2
+    c = 2.0 - x0 + 3.0 * x2
+    y0 = np.where(x0 <= t0, a, np.where(x1 <= t1, b, c))
+    y1 = np.where(x0 <= t0, -a, np.where(x1 <= t1, 2 * b, 0.5 * c))
+    return np.stack([y0, y1], axis=1)
+
+
+@pytest.fixture(scope="module")
+def piecewise_data():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(0, 1, size=(4000, 3)).astype(np.float32).astype(np.float64)
+    return X, _piecewise(X)
+
+
+def test_recovers_splits_at_candidate_thresholds(piecewise_data):
+    X, _ = piecewise_data
+    # True thresholds that are candidates (the 16th and 10th of 32 quantile cuts):
+    # the tree is exact, with the true leaf count, and stops there.
+    t0 = np.quantile(X[:, 0], 16 / 33, method="inverted_cdf")
+    t1 = np.quantile(X[:, 1], 10 / 33, method="inverted_cdf")
+    Y = _piecewise(X, t0, t1)
+    model = LinearModelTreeRegressor(max_leaves=10, n_thresholds=32).fit(X, Y)
+    assert model.n_leaves_ == 3
+    root, right = 0, model.children_right_[0]
+    assert model.feature_[root] == 0 and model.threshold_[root] == t0
+    assert model.feature_[right] == 1 and model.threshold_[right] == t1
+    X_test = np.random.default_rng(1).uniform(0, 1, size=(2000, 3))
+    assert model.score(X_test, _piecewise(X_test, t0, t1)) > 1 - 1e-9
+
+
+def test_recovers_splits_between_candidates_within_a_bin(piecewise_data):
+    X, Y = piecewise_data  # thresholds 0.5 and 0.3 fall between candidate cuts
+    model = LinearModelTreeRegressor(max_leaves=3, n_thresholds=32).fit(X, Y)
+    bin_width = 1.0 / 33 + 0.01  # quantile spacing of uniform data, plus sampling noise
+    root, right = 0, model.children_right_[0]
+    assert model.feature_[root] == 0 and abs(model.threshold_[root] - 0.5) < bin_width
+    assert model.feature_[right] == 1 and abs(model.threshold_[right] - 0.3) < bin_width
+    X_test = np.random.default_rng(1).uniform(0, 1, size=(2000, 3))
+    assert model.score(X_test, _piecewise(X_test)) > 0.95  # samples between cut and truth miss
+
+
+def test_single_output_is_one_dimensional(piecewise_data):
+    X, Y = piecewise_data
+    model = LinearModelTreeRegressor(max_leaves=4).fit(X, Y[:, 0])
+    assert model.predict(X).shape == (len(X),)
+    assert model.n_outputs_ == 1
+
+
+def test_predict_equals_exported_flat_tree(piecewise_data):
+    X, _ = piecewise_data
+    Y = np.stack([np.sin(3 * X[:, 0]) * X[:, 1], np.cos(2 * X[:, 2]) + X[:, 0] ** 2], axis=1)
+    model = LinearModelTreeRegressor(max_leaves=25, n_thresholds=16).fit(X, Y)
+    tree = model.to_flat_tree()
+    assert int(tree.leaf_mask.sum()) == model.n_leaves_ == 25
+    X_test = np.random.default_rng(2).uniform(-0.1, 1.1, size=(3000, 3)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(tree.predict(X_test)), model.predict(X_test), atol=2e-5)
+    leaf_nodes = np.asarray(tree.leaf_node)[np.asarray(tree.apply(X_test))]
+    np.testing.assert_array_equal(leaf_nodes, model.apply(X_test))
+    np.testing.assert_allclose(np.asarray(tree.data_lower), X.min(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(tree.output_scale), Y.std(axis=0), rtol=1e-5)
+
+
+def test_growth_limits_are_honoured():
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1, 1, size=(3000, 2))
+    y = np.sin(4 * X[:, 0]) + np.cos(3 * X[:, 1])
+    model = LinearModelTreeRegressor(max_leaves=50, max_depth=3, min_samples_leaf=40).fit(X, y)
+    assert model.n_leaves_ <= 8 and model.depth_ <= 3
+    leaves = model.children_left_ == -1
+    assert model.node_samples_[leaves].min() >= 40
+    assert model.node_samples_[leaves].sum() == len(X)
+    assert LinearModelTreeRegressor(max_leaves=7).fit(X, y).n_leaves_ == 7
+
+
+def test_feature_groups_are_split_in_order():
+    # y steps by 10 at x1 = 0.5 and by 3 at x0 = 0.5; x2 (in no group) steps too.
+    rng = np.random.default_rng(4)
+    X = rng.uniform(0, 1, size=(4000, 3))
+    y = 10.0 * (X[:, 1] > 0.5) + 3.0 * (X[:, 0] > 0.5) + 5.0 * (X[:, 2] > 0.5)
+    free = LinearModelTreeRegressor(max_leaves=8, linear_features=[0]).fit(X, y)
+    assert free.feature_[0] == 1  # without groups, the largest step first
+    model = LinearModelTreeRegressor(max_leaves=8, linear_features=[0],
+                                     feature_groups=[[0], [1]]).fit(X, y)
+    assert model.feature_[0] == 0  # group 0 removes > 1% of the error: it goes first
+    for child in (model.children_left_[0], model.children_right_[0]):
+        assert model.feature_[child] == 1  # x0 no longer gains: the next group
+    assert 2 not in set(model.feature_[model.children_left_ != -1])  # never an ungrouped one
+
+
+def test_split_and_linear_feature_subsets():
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-1, 1, size=(2000, 3))
+    y = np.abs(X[:, 0]) + 2 * X[:, 2]
+    model = LinearModelTreeRegressor(max_leaves=6, split_features=[0], linear_features=[0, 2]).fit(X, y)
+    assert set(model.feature_[model.children_left_ != -1]) == {0}
+    assert np.all(model.coef_[:, :, 1] == 0)
+    assert model.score(X, y) > 0.99
+
+
+def test_output_weights_change_what_is_split():
+    rng = np.random.default_rng(6)
+    X = rng.uniform(0, 1, size=(2000, 2))
+    Y = np.stack([X[:, 0] > 0.5, X[:, 1] > 0.5], axis=1).astype(float)
+    for weights, feature in (([1.0, 0.01], 0), ([0.01, 1.0], 1)):
+        model = LinearModelTreeRegressor(max_leaves=2, output_weights=weights).fit(X, Y)
+        assert model.feature_[0] == feature
+
+
+@pytest.mark.parametrize("bad, match", [
+    ("nan_x", "NaN"), ("nan_y", "NaN"), ("lengths", "inconsistent numbers of samples"),
+    ("few", "fewer than min_samples_leaf=50"), ("weights", "output_weights must be 2 positive"),
+    ("groups", r"feature_groups\[1\] must be distinct feature indices in 0..2"),
+    ("leaves", "max_leaves must be an integer >= 1"),
+])
+def test_bad_input_gives_clear_error(bad, match):
+    rng = np.random.default_rng(7)
+    X, Y = rng.normal(size=(100, 3)), rng.normal(size=(100, 2))
+    params = {}
+    if bad == "nan_x":
+        X[3, 1] = np.nan
+    elif bad == "nan_y":
+        Y[5, 0] = np.nan
+    elif bad == "lengths":
+        Y = Y[:-1]
+    elif bad == "few":
+        X, Y, params = X[:40], Y[:40], {"min_samples_leaf": 50}
+    elif bad == "weights":
+        params = {"output_weights": [1.0, -1.0]}
+    elif bad == "groups":
+        params = {"feature_groups": [[0], [1, 5]]}
+    elif bad == "leaves":
+        params = {"max_leaves": 0}
+    with pytest.raises(ValueError, match=match):
+        LinearModelTreeRegressor(**params).fit(X, Y)
+
+
+def test_unfitted_predict_raises():
+    with pytest.raises(NotFittedError):
+        LinearModelTreeRegressor().predict(np.zeros((2, 3)))
+
+
+@parametrize_with_checks([LinearModelTreeRegressor()])
+def test_sklearn_estimator_checks(estimator, check):
+    # check_regressor_data_not_an_array skips itself where pandas is not installed.
+    check(estimator)
