@@ -1,0 +1,416 @@
+"""Accuracy of explain() against exact float64 reference optima (tests/reference.py).
+
+Part 1 validates the references themselves (cvxpy/Clarabel, dense random search), so a
+failure in part 2 points at the solver. Part 2 runs explain(..., candidates="all") on
+small random trees, ~200 states per configuration, and checks:
+
+* J within 1e-4 (1 + |J*|) of the exact optimum on >= 99% of states;
+* never below J* by more than that (J recomputed in float64 from x_cf, and the reported
+  objective agreeing with the recomputation);
+* never worse than the paper's method (first num_explanations leaves in tree-distance
+  order, each solved exactly) by more than 1e-6 (1 + |J|);
+* num_explanations=3: distinct leaves, ranked, each optimal in its leaf, matching the
+  3 best leaves' optima;
+* contrast: J* >= 0 -> Status.NO_IMPROVEMENT;
+* tree.apply(x_cf) == leaf for every valid explanation.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+import pytest
+
+import reference as R
+from conftest import explain_or_skip, random_states, random_tree, tree_prediction
+
+NUM_STATES = 200
+TOL = 1e-4        # J tolerance, relative to 1 + |J*|
+PAPER_TOL = 1e-6  # "never worse than the paper", relative to 1 + |J|
+FRACTION = 0.99   # share of states that must reach the optimum
+
+
+# ------------------------------------------------------------- part 1: the references
+def _random_search_leaf(prob, x, r, leaf, rng, count=3000):
+    """Best J over random points of the leaf (uniform, with coordinates snapped to x or
+    the box bounds so that sparse faces are sampled too)."""
+    m = prob.m
+    lo, hi = prob.lower[leaf], prob.upper[leaf]
+    pts = lo + rng.uniform(size=(count, m)) * (hi - lo)
+    snap = rng.uniform(size=(count, m)) < 0.4
+    choice = rng.integers(0, 3, size=(count, m))
+    values = np.stack([np.broadcast_to(x, (count, m)), np.broadcast_to(lo, (count, m)),
+                       np.broadcast_to(hi, (count, m))], axis=-1)
+    pts = np.where(snap, np.take_along_axis(values, choice[..., None], -1)[..., 0], pts)
+    pts = np.where(prob.immutable, x, pts)
+    ok = R.feasible(prob, x, pts, np.full(count, leaf))
+    if prob.mode == "contrast":
+        ok &= ~np.all(np.abs(pts - x) <= prob.change_tol, axis=-1)
+    if not ok.any():
+        return np.inf
+    return R.objective(prob, x, r, pts[ok], np.full(ok.sum(), leaf)).min()
+
+
+def _reference_problem(seed, m, n, mode, lam, immutable, bounded):
+    tree, _ = random_tree(100 + seed, m=m, n=n, num_leaves=10)
+    S = random_states(tree, 5, seed)
+    Y, leaf_a = tree_prediction(tree, S)
+    ob = None
+    if bounded:
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        lo[0], hi[0] = Y[:, 0].mean() - 1.0, Y[:, 0].mean() + 0.5
+        if n > 1:
+            lo[1] = Y[:, 1].mean() - 0.5
+        ob = (lo, hi)
+    prob = R.make_problem(tree, mode=mode, sparsity=lam, output_bounds=ob, immutable=immutable)
+    rng = np.random.default_rng(seed)
+    Rr = Y if mode == "contrast" else Y + rng.normal(size=Y.shape) * 1.5
+    return prob, S.astype(np.float64), Rr, leaf_a
+
+
+REF_CASES = [(seed, m, n, mode, lam, imm, bounded)
+             for seed, (m, n) in enumerate([(2, 1), (3, 2), (4, 3)])
+             for mode in ("contrast", "target")
+             for lam, imm, bounded in ((0.0, None, False), (0.2, [0], False), (0.0, None, True),
+                                       (0.2, [1], True))]
+
+
+@pytest.mark.parametrize("case", REF_CASES, ids=lambda c: "-".join(map(str, c)))
+def test_reference_not_beaten_by_random_search(case):
+    seed, m, n, mode, lam, imm, bounded = case
+    prob, S, Rr, leaf_a = _reference_problem(seed, m, n, mode, lam, imm, bounded)
+    J, xc = R.leaf_optima(prob, S, Rr)
+    leaves = np.broadcast_to(np.arange(prob.num_leaves), J.shape)
+    fin = np.isfinite(J)
+    assert fin.any()
+    # the minimisers are feasible and reproduce J
+    np.testing.assert_allclose(R.objective(prob, S[:, None], Rr[:, None], xc, leaves)[fin], J[fin])
+    assert R.feasible(prob, S[:, None], xc, leaves)[fin].all()
+    rng = np.random.default_rng(seed)
+    for b in range(S.shape[0]):
+        for l in range(prob.num_leaves):
+            if not prob.leaf_ok[l]:
+                continue
+            if mode == "contrast" and l == leaf_a[b] and J[b, l] >= 0:
+                continue  # own leaf without improvement: points near x approach 0 (+lambda)
+            best = _random_search_leaf(prob, S[b], Rr[b], l, rng)
+            if np.isinf(J[b, l]):
+                assert np.isinf(best), f"reference calls leaf {l} infeasible for {S[b]}, random search {best}"
+                continue
+            assert best >= J[b, l] - 1e-9 * (1 + abs(J[b, l])), (
+                f"random search beats the reference: state {S[b]}, leaf {l}, J*={J[b, l]}, "
+                f"random {best}")
+
+
+@pytest.mark.parametrize("case", [c for c in REF_CASES if c[3] == "target"],
+                         ids=lambda c: "-".join(map(str, c)))
+def test_target_reference_matches_cvxpy(case):
+    seed, m, n, mode, lam, imm, bounded = case
+    prob, S, Rr, _ = _reference_problem(seed, m, n, mode, lam, imm, bounded)
+    J, _ = R.leaf_optima(prob, S, Rr)
+    solver = _cvxpy(m, n)
+    for b in range(2):
+        for l in range(prob.num_leaves):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                Jc, _ = solver.leaf_optimum(prob, S[b], Rr[b], l)
+            if np.isinf(Jc) or np.isinf(J[b, l]):
+                assert np.isinf(Jc) and np.isinf(J[b, l]), (b, l, J[b, l], Jc)
+                continue
+            assert abs(Jc - J[b, l]) <= 1e-6 * (1 + abs(Jc)), (
+                f"state {S[b]}, leaf {l}: KKT enumeration {J[b, l]}, cvxpy {Jc}")
+
+
+@functools.lru_cache(maxsize=None)
+def _cvxpy(m, n):
+    return R.CvxpyTarget(m, n)
+
+
+def test_tree_order_matches_definition():
+    tree, _ = random_tree(7, m=3, n=1, num_leaves=20)
+    path, depth = np.asarray(tree.leaf_path), np.asarray(tree.leaf_depth)
+    L = tree.num_leaves
+    order = R.tree_order(tree, np.arange(L))
+    for a in range(L):
+        assert order[a, 0] == a
+        dist = []
+        for l in order[a]:
+            common = np.sum((path[a] == path[l]) & (path[a] >= 0)) - 1
+            dist.append(0 if l == a else depth[a] + depth[l] - 2 * common - 1)
+        assert np.all(np.diff(dist) >= 0), (a, dist)
+        # siblings (distance 1) exist for a leaf whose parent's other child is a leaf
+        assert sorted(order[a]) == list(range(L))
+
+
+# --------------------------------------------------------------- part 2: explain()
+def _bounds_from(Y, kind):
+    n = Y.shape[1]
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    if kind == "target":
+        lo[0] = np.quantile(Y[:, 0], 0.3)
+        if n > 1:
+            hi[1] = np.quantile(Y[:, 1], 0.6)
+    else:  # contrast: limit how far y' may move
+        lo[0], hi[0] = np.quantile(Y[:, 0], 0.1), np.quantile(Y[:, 0], 0.9)
+    return lo, hi
+
+
+# name: (tree seed, m, n, leaves, mode, options)
+CONFIGS = {
+    "contrast-basic": (1, 3, 2, 16, "contrast", {}),
+    "contrast-sparse": (2, 4, 3, 32, "contrast", dict(sparsity=0.3)),
+    "contrast-immutable": (3, 4, 2, 24, "contrast", dict(immutable=[1], alpha=2.0)),
+    "contrast-immutable-sparse": (4, 3, 2, 40, "contrast", dict(immutable=[0], sparsity=0.15)),
+    "contrast-scales-bounds": (5, 3, 1, 20, "contrast", dict(
+        feature_scale="half", output_scale="double", input_bounds="inner", alpha=4.0)),
+    "contrast-output-bounds": (6, 3, 2, 12, "contrast", dict(output_bounds="contrast")),
+    "target-basic": (11, 3, 2, 16, "target", {}),
+    "target-sparse": (12, 4, 3, 32, "target", dict(sparsity=0.2, beta=2.0)),
+    "target-immutable": (13, 4, 2, 24, "target", dict(immutable=[0, 2])),
+    "target-immutable-sparse": (14, 3, 2, 40, "target", dict(immutable=[1], sparsity=0.1)),
+    "target-output-bounds": (15, 3, 2, 16, "target", dict(output_bounds="target")),
+    "target-output-bounds-sparse": (16, 3, 2, 12, "target", dict(
+        output_bounds="target", sparsity=0.2, immutable=[2])),
+    "target-scales": (17, 4, 1, 20, "target", dict(
+        feature_scale="half", output_scale="double", beta=0.5)),
+}
+
+
+class Case:
+    """One configuration: tree, states, reference per-leaf optima and explain's answer."""
+
+    def __init__(self, name):
+        seed, m, n, leaves, mode, opts = CONFIGS[name]
+        self.name, self.mode = name, mode
+        self.tree, _ = random_tree(seed, m=m, n=n, num_leaves=leaves)
+        tree = self.tree
+        self.S = random_states(tree, NUM_STATES, 1000 + seed)
+        self.Y, self.leaf_a = tree_prediction(tree, self.S)
+        kw = dict(opts)
+        if kw.get("feature_scale") == "half":
+            kw["feature_scale"] = np.asarray(tree.feature_scale) * np.linspace(0.5, 1.5, m)
+        if kw.get("output_scale") == "double":
+            kw["output_scale"] = np.asarray(tree.output_scale) * 2.0
+        if kw.get("input_bounds") == "inner":
+            lo, hi = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+            kw["input_bounds"] = (lo + 0.1 * (hi - lo), hi - 0.05 * (hi - lo))
+        if isinstance(kw.get("output_bounds"), str):
+            kw["output_bounds"] = _bounds_from(self.Y, kw["output_bounds"])
+        if mode == "target":
+            rng = np.random.default_rng(seed)
+            scale = np.asarray(kw.get("output_scale", tree.output_scale), np.float64)
+            self.T = (self.Y + rng.normal(size=self.Y.shape) * 0.5 * scale).astype(np.float32)
+            self.R = self.T.astype(np.float64)
+        else:
+            self.T, self.R = None, self.Y
+        self.kw = kw
+        self.prob = R.make_problem(tree, mode=mode, **kw)
+        self.J_leaf, self.x_leaf = R.leaf_optima(self.prob, self.S, self.R)
+        self.J_star = self.J_leaf.min(axis=1)
+        self.order = R.tree_order(tree, self.leaf_a)
+
+    def explain(self, **extra):
+        lm = explain_or_skip()
+        target = {} if self.T is None else dict(target=self.T)
+        exp = lm.explain(self.tree, self.S, mode=self.mode, **target, **self.kw, **extra)
+        return lm, exp
+
+    @functools.cached_property
+    def exp3(self):
+        return self.explain(num_explanations=3, candidates="all")
+
+
+@functools.lru_cache(maxsize=None)
+def _case(name):
+    return Case(name)
+
+
+@pytest.fixture(params=list(CONFIGS), scope="module")
+def case(request):
+    return _case(request.param)
+
+
+def _np(exp):
+    return {k: (None if getattr(exp, k) is None else np.asarray(getattr(exp, k)))
+            for k in ("x_cf", "y_cf_tree", "leaf", "objective", "valid", "status")}
+
+
+def _improving(case):
+    """States where an explanation must exist: J* finite (and < 0 in contrast mode,
+    with a margin so that borderline states are left out)."""
+    J = case.J_star
+    if case.mode == "contrast":
+        return np.isfinite(J) & (J < -TOL)
+    return np.isfinite(J)
+
+
+def _fmt(case, b, got, want, leaf=None):
+    return (f"[{case.name}] state {b}: x={case.S[b].tolist()} (leaf {case.leaf_a[b]}), "
+            f"J={got!r} vs J*={want!r}" + ("" if leaf is None else f", explain leaf {leaf}, "
+                                            f"reference best leaf {int(np.argmin(case.J_leaf[b]))}"))
+
+
+def test_exact_optimum(case):
+    lm, exp = case.exp3
+    e = _np(exp)
+    J0 = e["objective"][:, 0]
+    need = _improving(case)
+    err = np.abs(J0 - case.J_star)
+    ok = err <= TOL * (1 + np.abs(case.J_star))
+    bad = np.flatnonzero(need & ~ok)
+    msg = "\n".join(_fmt(case, b, J0[b], case.J_star[b], e["leaf"][b, 0]) for b in bad[:10])
+    assert ok[need].mean() >= FRACTION, (
+        f"{len(bad)}/{need.sum()} states miss the optimum by more than {TOL}(1+|J*|):\n{msg}")
+    assert np.all(e["status"][need] == lm.Status.OK), [
+        (int(b), int(e["status"][b])) for b in np.flatnonzero(need & (e["status"] != lm.Status.OK))[:10]]
+
+
+def test_never_below_optimum_and_objective_consistent(case):
+    _, exp = case.exp3
+    e = _np(exp)
+    valid = e["leaf"] >= 0
+    assert np.array_equal(valid, e["valid"]), "valid must be exactly the slots with a leaf"
+    b_idx, s_idx = np.nonzero(valid)
+    leaf = e["leaf"][b_idx, s_idx]
+    x_cf = e["x_cf"][b_idx, s_idx].astype(np.float64)
+    J_re = R.objective(case.prob, case.S[b_idx].astype(np.float64), case.R[b_idx], x_cf, leaf)
+    J_rep = e["objective"][b_idx, s_idx].astype(np.float64)
+    J_leaf_opt = case.J_leaf[b_idx, leaf]
+    tol = TOL * (1 + np.abs(J_leaf_opt))
+    # x_cf must be feasible (output bounds with the issue's 1e-4 scale slack)
+    feas = R.feasible(case.prob, case.S[b_idx], x_cf, leaf, tol=1e-4)
+    assert feas.all(), "infeasible x_cf: " + "; ".join(
+        f"state {b} slot {s} leaf {l} x_cf {x.tolist()}" for b, s, l, x in
+        list(zip(b_idx[~feas], s_idx[~feas], leaf[~feas], x_cf[~feas]))[:5])
+    # the reported objective is J at x_cf
+    inconsistent = np.abs(J_rep - J_re) > TOL * (1 + np.abs(J_re))
+    assert not inconsistent.any(), "reported objective != J(x_cf): " + "; ".join(
+        f"state {b} slot {s}: reported {r} recomputed {j}" for b, s, r, j in
+        list(zip(b_idx[inconsistent], s_idx[inconsistent], J_rep[inconsistent], J_re[inconsistent]))[:5])
+    # nothing beats the exact optimum of its leaf
+    below = J_re < J_leaf_opt - tol
+    assert not below.any(), "J below the exact optimum of its leaf (a bug):\n" + "\n".join(
+        _fmt(case, b, j, jl, l) for b, j, jl, l in
+        list(zip(b_idx[below], J_re[below], J_leaf_opt[below], leaf[below]))[:10])
+
+
+def test_not_worse_than_paper(case):
+    _, exp = case.exp3
+    e = _np(exp)
+    x_cf = e["x_cf"][:, 0].astype(np.float64)
+    leaf = e["leaf"][:, 0]
+    J = np.where(leaf >= 0, R.objective(case.prob, case.S, case.R, np.nan_to_num(x_cf),
+                                        np.maximum(leaf, 0)), np.inf)
+    for k in (1, 3):
+        paper = R.paper_optimum(case.J_leaf, case.order, k)
+        if case.mode == "contrast":
+            paper = np.where(paper < 0, paper, np.inf)  # no counterfactual from the paper either
+        worse = np.isfinite(paper) & (J > paper + PAPER_TOL * (1 + np.abs(paper)))
+        assert not worse.any(), f"worse than the paper's method with {k} leaves:\n" + "\n".join(
+            _fmt(case, b, J[b], paper[b], leaf[b]) for b in np.flatnonzero(worse)[:10])
+
+
+def test_top3_distinct_ranked_and_optimal(case):
+    _, exp = case.exp3
+    e = _np(exp)
+    valid = e["leaf"] >= 0
+    obj = e["objective"]
+    for b in range(NUM_STATES):
+        leaves = e["leaf"][b][valid[b]]
+        assert len(set(leaves.tolist())) == len(leaves), f"state {b}: repeated leaves {leaves}"
+        assert np.all(valid[b][:-1] >= valid[b][1:]), f"state {b}: valid slots not first {valid[b]}"
+        assert np.all(np.diff(obj[b][valid[b]]) >= -1e-6), f"state {b}: not ranked {obj[b]}"
+    # each slot matches the k-th best leaf optimum
+    _, best_raw = R.best_k(case.J_leaf, 3)
+    best = np.where(best_raw < 0, best_raw, np.inf) if case.mode == "contrast" else best_raw
+    for s in range(3):
+        want, got = best[:, s], obj[:, s].astype(np.float64)
+        clear = np.isfinite(want) & ((case.mode != "contrast") | (want < -TOL))
+        ok = np.abs(got - want) <= TOL * (1 + np.abs(want))
+        rate = ok[clear].mean() if clear.any() else 1.0
+        assert rate >= FRACTION, (
+            f"slot {s}: only {rate:.3f} of states match the {s + 1}-th best leaf optimum:\n"
+            + "\n".join(_fmt(case, b, got[b], want[b], e["leaf"][b, s])
+                        for b in np.flatnonzero(clear & ~ok)[:10]))
+        # no explanation in slot s when fewer than s + 1 leaves have one
+        none_wanted = (best_raw[:, s] >= TOL) if case.mode == "contrast" else ~np.isfinite(best_raw[:, s])
+        extra = np.flatnonzero(valid[:, s] & none_wanted)
+        assert len(extra) == 0, f"slot {s} filled although no leaf qualifies: " + "; ".join(
+            _fmt(case, b, got[b], best_raw[b, s], e["leaf"][b, s]) for b in extra[:5])
+
+
+def test_contrast_no_improvement_status(case):
+    if case.mode != "contrast":
+        pytest.skip("contrast mode only")
+    lm, exp = case.exp3
+    e = _np(exp)
+    none = case.J_star >= TOL * 1  # clearly no improving counterfactual
+    bad = np.flatnonzero(none & (e["status"] != lm.Status.NO_IMPROVEMENT))
+    assert len(bad) == 0, "expected NO_IMPROVEMENT:\n" + "\n".join(
+        _fmt(case, b, e["objective"][b, 0], case.J_star[b]) + f" status {e['status'][b]}" for b in bad[:10])
+    assert not e["valid"][none].any()
+
+
+def test_target_status(case):
+    if case.mode != "target":
+        pytest.skip("target mode only")
+    lm, exp = case.exp3
+    e = _np(exp)
+    want = np.where(np.isfinite(case.J_star), lm.Status.OK, lm.Status.INFEASIBLE)
+    bad = np.flatnonzero(e["status"] != want)
+    assert len(bad) == 0, [(int(b), int(e["status"][b]), float(case.J_star[b])) for b in bad[:10]]
+
+
+def test_apply_matches_leaf(case):
+    _, exp = case.exp3
+    e = _np(exp)
+    b_idx, s_idx = np.nonzero(e["leaf"] >= 0)
+    x_cf = e["x_cf"][b_idx, s_idx]
+    applied = np.asarray(case.tree.apply(x_cf))
+    wrong = applied != e["leaf"][b_idx, s_idx]
+    assert not wrong.any(), "tree.apply(x_cf) != leaf: " + "; ".join(
+        f"state {b} slot {s} x_cf {x.tolist()} leaf {l} apply {a}" for b, s, x, l, a in
+        list(zip(b_idx[wrong], s_idx[wrong], x_cf[wrong], e["leaf"][b_idx, s_idx][wrong], applied[wrong]))[:5])
+    # y_cf_tree is the leaf model at x_cf
+    y = np.asarray(case.tree.predict_leaf(x_cf, e["leaf"][b_idx, s_idx]))
+    np.testing.assert_allclose(e["y_cf_tree"][b_idx, s_idx], y, rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------- restricted candidate sets
+def _box_order(case):
+    """Leaves by weighted L1 distance from x to the feasible box (infeasible last)."""
+    p = case.prob
+    gap = np.maximum(np.maximum(p.lower[None] - case.S[:, None], case.S[:, None] - p.upper[None]), 0)
+    dist = np.sum(gap * p.w, axis=-1)
+    imm_out = np.any(p.immutable & (gap > 0), axis=-1)
+    dist = np.where(p.leaf_ok[None] & ~imm_out, dist, np.inf)
+    return np.argsort(dist, axis=1, kind="stable")
+
+
+@pytest.mark.parametrize("name", ["contrast-sparse", "target-sparse", "target-output-bounds"])
+@pytest.mark.parametrize("ordering", ["tree", "box"])
+def test_candidates_k(name, ordering):
+    K = 4
+    case = _case(name)
+    _, exp = case.explain(num_explanations=1, candidates=K, ordering=ordering)
+    e = _np(exp)
+    x_cf, leaf = e["x_cf"][:, 0].astype(np.float64), e["leaf"][:, 0]
+    J = np.where(leaf >= 0, R.objective(case.prob, case.S, case.R, np.nan_to_num(x_cf),
+                                        np.maximum(leaf, 0)), np.inf)
+    order = case.order if ordering == "tree" else _box_order(case)
+    want = R.paper_optimum(case.J_leaf, order, K)
+    if case.mode == "contrast":
+        want = np.where(want < 0, want, np.inf)
+    # never better than the global optimum, never worse than the paper with K leaves
+    below = J < case.J_star - TOL * (1 + np.abs(case.J_star))
+    assert not below.any(), [_fmt(case, b, J[b], case.J_star[b]) for b in np.flatnonzero(below)[:5]]
+    if ordering == "tree":
+        worse = np.isfinite(want) & (J > want + PAPER_TOL * (1 + np.abs(want)))
+        assert not worse.any(), "worse than the paper with K leaves:\n" + "\n".join(
+            _fmt(case, b, J[b], want[b], leaf[b]) for b in np.flatnonzero(worse)[:10])
+    clear = np.isfinite(want) & ((case.mode != "contrast") | (want < -TOL))
+    ok = np.abs(J - want) <= TOL * (1 + np.abs(want))
+    assert ok[clear].mean() >= FRACTION, "\n".join(
+        _fmt(case, b, J[b], want[b], leaf[b]) for b in np.flatnonzero(clear & ~ok)[:10])
