@@ -323,7 +323,7 @@ def test_top3_distinct_ranked_and_optimal(case):
         assert np.all(valid[b][:-1] >= valid[b][1:]), f"state {b}: valid slots not first {valid[b]}"
         assert np.all(np.diff(obj[b][valid[b]]) >= -1e-6), f"state {b}: not ranked {obj[b]}"
     # each slot matches the k-th best leaf optimum
-    _, best_raw = R.best_k(case.J_leaf, 3)
+    ref_leaf, best_raw = R.best_k(case.J_leaf, 3)
     best = np.where(best_raw < 0, best_raw, np.inf) if case.mode == "contrast" else best_raw
     for s in range(3):
         want, got = best[:, s], obj[:, s].astype(np.float64)
@@ -333,6 +333,7 @@ def test_top3_distinct_ranked_and_optimal(case):
         assert rate >= FRACTION, (
             f"slot {s}: only {rate:.3f} of states match the {s + 1}-th best leaf optimum:\n"
             + "\n".join(_fmt(case, b, got[b], want[b], e["leaf"][b, s])
+                        + f", reference {s + 1}-th leaf {ref_leaf[b, s]}"
                         for b in np.flatnonzero(clear & ~ok)[:10]))
         # no explanation in slot s when fewer than s + 1 leaves have one
         none_wanted = (best_raw[:, s] >= TOL) if case.mode == "contrast" else ~np.isfinite(best_raw[:, s])
