@@ -376,10 +376,18 @@ _histogram_jit = jax.jit(_histogram, static_argnames="num_bins")
 def _child_splits(small, parent, small_is_left, group_mask, *, p, n, ridge, min_leaf, fraction):
     """Moments and best splits of both children of a split from the smaller child's bin
     moments (ms, B, K): the larger child's are the parent's minus the smaller's. Separate
-    from the (padded, per-size) histogram so that this program compiles once per fit."""
+    from the (padded, per-size) histogram so that this program compiles once per fit.
+
+    Returns the left and right bin moments and a (2, 4 + K) float64 summary per child:
+    gain, split feature position, threshold bin, node SSE, node moments (one transfer)."""
     large = parent - small
-    H = jnp.where(small_is_left, jnp.stack([small, large]), jnp.stack([large, small]))
-    return H, _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction)
+    H_left = jnp.where(small_is_left, small, large)
+    H_right = jnp.where(small_is_left, large, small)
+    gain, feature, tbin, sse, total = _best_splits(
+        jnp.stack([H_left, H_right]), group_mask, p, n, ridge, min_leaf, fraction)
+    summary = jnp.concatenate([jnp.stack([gain, feature.astype(gain.dtype),
+                                          tbin.astype(gain.dtype), sse], axis=1), total], axis=1)
+    return H_left, H_right, summary
 
 
 def _padded(rows, *arrays):
@@ -405,14 +413,14 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
     left, right, feature, tbin, moments, counts, depths = [], [], [], [], [], [], []
     hist, samples, best, heap = {}, {}, {}, []
 
-    def add_node(H, info, c, rows, depth):
+    def add_node(H, summary, rows, depth):
         node = len(left)
-        gain, f, t, _, total = (np.asarray(a[c]) for a in info)
+        gain, f, t = summary[0], int(summary[1]), int(summary[2])
         left.append(-1), right.append(-1), feature.append(-1), tbin.append(-1)
-        moments.append(total), counts.append(len(rows)), depths.append(depth)
+        moments.append(summary[4:]), counts.append(len(rows)), depths.append(depth)
         if (np.isfinite(gain) and gain > tolerance and len(rows) >= 2 * min_samples_leaf
                 and (max_depth is None or depth < max_depth)):
-            hist[node], samples[node], best[node] = H[c], rows, (int(f), int(t))
+            hist[node], samples[node], best[node] = H, rows, (f, t)
             heapq.heappush(heap, (-float(gain), node))
 
     with jax.enable_x64(True):
@@ -420,10 +428,10 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
         rows = np.arange(num)
         H = _histogram_jit(*_padded(rows, Z, Ys, bins), num_bins=num_bins)
         # The root as the "left child" of itself (the right one is empty): one program.
-        H, info = _child_splits(H, H, True, group_mask, **static)
-        info = jax.device_get(info)
-        tolerance = 1e-12 * max(float(info[3][0]), 1e-300)
-        add_node(H, info, 0, rows, 0)
+        H, _, summary = _child_splits(H, H, True, group_mask, **static)
+        summary = np.asarray(summary)
+        tolerance = 1e-12 * max(float(summary[0, 3]), 1e-300)
+        add_node(H, summary[0], rows, 0)
         leaves = 1
         while heap and leaves < max_leaves:
             _, node = heapq.heappop(heap)
@@ -434,12 +442,13 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
             small_is_left = len(rows_left) <= len(rows_right)
             small = rows_left if small_is_left else rows_right
             small = _histogram_jit(*_padded(small, Z, Ys, bins), num_bins=num_bins)
-            H, info = _child_splits(small, hist.pop(node), small_is_left, group_mask, **static)
-            info = jax.device_get(info)
+            H_left, H_right, summary = _child_splits(small, hist.pop(node), small_is_left,
+                                                     group_mask, **static)
+            summary = np.asarray(summary)
             left[node], right[node] = len(left), len(left) + 1
             feature[node], tbin[node] = f, t
-            add_node(H, info, 0, rows_left, depths[node] + 1)
-            add_node(H, info, 1, rows_right, depths[node] + 1)
+            add_node(H_left, summary[0], rows_left, depths[node] + 1)
+            add_node(H_right, summary[1], rows_right, depths[node] + 1)
             leaves += 1
     return (np.asarray(left), np.asarray(right), np.asarray(feature), np.asarray(tbin),
             np.stack(moments), np.asarray(counts), np.asarray(depths))
