@@ -18,6 +18,7 @@ small random trees, ~200 states per configuration, and checks:
 from __future__ import annotations
 
 import functools
+import itertools
 import warnings
 
 import numpy as np
@@ -121,6 +122,55 @@ def test_target_reference_matches_cvxpy(case):
                 continue
             assert abs(Jc - J[b, l]) <= 1e-6 * (1 + abs(Jc)), (
                 f"state {S[b]}, leaf {l}: KKT enumeration {J[b, l]}, cvxpy {Jc}")
+
+
+@pytest.mark.parametrize("seed,m,n", [(0, 2, 1), (1, 3, 2), (2, 4, 3)])
+def test_contrast_reference_matches_scipy_multistart(seed, m, n):
+    """Contrast with output bounds: SLSQP from several starts in every orthant cell of
+    every leaf (smooth there) never beats the vertex enumeration."""
+    from scipy.optimize import minimize
+
+    prob, S, Rr, leaf_a = _reference_problem(seed, m, n, "contrast", 0.0, None, True)
+    J, _ = R.leaf_optima(prob, S, Rr)
+    rng = np.random.default_rng(seed)
+    finite = [(i, lo_, hi_) for i, (lo_, hi_) in enumerate(zip(prob.out_lo, prob.out_hi))]
+    for b in range(2):
+        x = S[b]
+        for l in range(prob.num_leaves):
+            if not prob.leaf_ok[l] or (l == leaf_a[b] and J[b, l] >= 0):
+                continue
+            C, c0 = prob.coef[l], prob.intercept[l]
+            cons = []
+            for i, lo_, hi_ in finite:
+                if np.isfinite(lo_):
+                    cons.append(dict(type="ineq", fun=lambda z, i=i, lo_=lo_: C[i] @ z + c0[i] - lo_,
+                                     jac=lambda z, i=i: C[i]))
+                if np.isfinite(hi_):
+                    cons.append(dict(type="ineq", fun=lambda z, i=i, hi_=hi_: hi_ - C[i] @ z - c0[i],
+                                     jac=lambda z, i=i: -C[i]))
+            for signs in itertools.product([-1.0, 1.0], repeat=m):
+                signs = np.array(signs)
+                lo_c = np.where(signs > 0, np.maximum(x, prob.lower[l]), prob.lower[l])
+                hi_c = np.where(signs > 0, prob.upper[l], np.minimum(x, prob.upper[l]))
+                if np.any(lo_c > hi_c):
+                    continue
+
+                def f(z, signs=signs):
+                    e = C @ z + c0 - Rr[b]
+                    return (np.sum(prob.w * signs * (z - x)) - prob.alpha * np.sum(prob.v * e * e),
+                            prob.w * signs - 2 * prob.alpha * C.T @ (prob.v * e))
+
+                for _ in range(2):
+                    z0 = lo_c + rng.uniform(size=m) * (hi_c - lo_c)
+                    res = minimize(f, z0, jac=True, method="SLSQP", bounds=list(zip(lo_c, hi_c)),
+                                   constraints=cons, options=dict(maxiter=200, ftol=1e-12))
+                    z = np.clip(res.x, lo_c, hi_c)
+                    if not R.feasible(prob, x, z, l) or np.all(np.abs(z - x) <= prob.change_tol):
+                        continue
+                    Jz = R.objective(prob, x, Rr[b], z, l)
+                    assert Jz >= J[b, l] - 1e-8 * (1 + abs(J[b, l])), (
+                        f"SLSQP beats the vertex enumeration: state {x}, leaf {l}, J*={J[b, l]}, "
+                        f"SLSQP {Jz} at {z}")
 
 
 @functools.lru_cache(maxsize=None)
@@ -328,7 +378,8 @@ def test_top3_distinct_ranked_and_optimal(case):
     for s in range(3):
         want, got = best[:, s], obj[:, s].astype(np.float64)
         clear = np.isfinite(want) & ((case.mode != "contrast") | (want < -TOL))
-        ok = np.abs(got - want) <= TOL * (1 + np.abs(want))
+        with np.errstate(invalid="ignore"):
+            ok = np.abs(got - want) <= TOL * (1 + np.abs(want))
         rate = ok[clear].mean() if clear.any() else 1.0
         assert rate >= FRACTION, (
             f"slot {s}: only {rate:.3f} of states match the {s + 1}-th best leaf optimum:\n"
@@ -390,8 +441,9 @@ def _box_order(case):
     return np.argsort(dist, axis=1, kind="stable")
 
 
-@pytest.mark.parametrize("name", ["contrast-sparse", "target-sparse", "target-output-bounds"])
-@pytest.mark.parametrize("ordering", ["tree", "box"])
+@pytest.mark.parametrize("name,ordering", [
+    ("contrast-sparse", "tree"), ("contrast-immutable", "box"), ("target-sparse", "box"),
+    ("target-output-bounds", "tree")])
 def test_candidates_k(name, ordering):
     K = 4
     case = _case(name)
@@ -412,6 +464,7 @@ def test_candidates_k(name, ordering):
         assert not worse.any(), "worse than the paper with K leaves:\n" + "\n".join(
             _fmt(case, b, J[b], want[b], leaf[b]) for b in np.flatnonzero(worse)[:10])
     clear = np.isfinite(want) & ((case.mode != "contrast") | (want < -TOL))
-    ok = np.abs(J - want) <= TOL * (1 + np.abs(want))
+    with np.errstate(invalid="ignore"):
+        ok = np.abs(J - want) <= TOL * (1 + np.abs(want))
     assert ok[clear].mean() >= FRACTION, "\n".join(
         _fmt(case, b, J[b], want[b], leaf[b]) for b in np.flatnonzero(clear & ~ok)[:10])

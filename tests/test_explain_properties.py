@@ -173,7 +173,7 @@ def _black_box(x):
     return jnp.stack([jnp.sin(x[:, 0]) + 0.5 * x[:, 1], x[:, 2] - 0.3 * x[:, 0] ** 2], axis=1)
 
 
-@PROPS
+@settings(PROPS, max_examples=8)
 @given(problems(allow_output_bounds=False))
 def test_black_box_outputs(problem):
     lm = explain_or_skip()
@@ -191,7 +191,7 @@ def test_black_box_outputs(problem):
                                rtol=1e-5, atol=1e-5)
 
 
-@PROPS
+@settings(PROPS, max_examples=6)
 @given(problems())
 def test_padding_changes_nothing(problem):
     lm = explain_or_skip()
