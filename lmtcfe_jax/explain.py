@@ -209,12 +209,11 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     self_e = tree.predict_leaf(x, state_leaf) - r
     j_self = jnp.where(contrast, quadratic * jnp.sum(wts.output * self_e * self_e, axis=1), jnp.inf)
 
-    solve_state = functools.partial(
-        _solve_state, tree, cons=cons, wts=wts, curvature=curvature,
+    solve_chunk = functools.partial(
+        _solve_chunk, tree, cons=cons, wts=wts, curvature=curvature,
         num_explanations=num_explanations, leaf_chunk=leaf_chunk, solver=solver,
         contrast=contrast, output_bounded=output_bounded, sparse=sparse)
-    x_cf, leaf, obj, any_feasible = _map_chunks(
-        jax.vmap(solve_state), (x, r, cand, j_self), state_chunk)
+    x_cf, leaf, obj, any_feasible = _map_chunks(solve_chunk, (x, r, cand, j_self), state_chunk)
 
     valid = jnp.isfinite(obj) & finite[:, None]
     status = jnp.where(~finite, Status.INVALID_INPUT,
@@ -266,52 +265,55 @@ def _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
     return idx.astype(jnp.int32)
 
 
-def _solve_state(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanations,
+def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanations,
                  leaf_chunk, solver, contrast, output_bounded, sparse):
-    """Branch and bound over one state's candidate leaves: leaves sorted by a lower bound
-    on J, solved ``leaf_chunk`` at a time until the next bound cannot beat the k-th best.
-    Returns x_cf (k, m), leaf (k,), J (k,), any leaf feasible ()."""
-    k, P = num_explanations, leaf_chunk
-    probs = jax.vmap(leaf_problem, (None, 0, None, None, None))(tree, cand, x, r, cons)
-    bound = jax.vmap(lower_bound, (0, None))(probs, wts)
-    order = jnp.argsort(bound)
-    K = cand.shape[0]
-    chunks = -(-K // P)
-    pad = chunks * P - K
-    bound = jnp.pad(bound[order], (0, pad), constant_values=jnp.inf)
-    probs = jax.tree_util.tree_map(lambda a: _pad_rows(a[order], pad), probs)
-    leaves = _pad_rows(cand[order], pad)
+    """Branch and bound over the candidate leaves of S states at once. Each step solves,
+    per state, the ``leaf_chunk`` unsolved leaves of smallest lower bound on J; a state
+    stops when no unsolved leaf's bound beats its k-th best J (so the result equals
+    solving every candidate). x: (S, m), r: (S, n), cand: (S, K), j_self: (S,).
+    Returns x_cf (S, k, m), leaf (S, k), J (S, k), any leaf feasible (S,)."""
+    S, m = x.shape
+    k, P = num_explanations, min(leaf_chunk, cand.shape[1])
+    per_leaf = jax.vmap(leaf_problem, (None, 0, None, None, None))
+    problems = jax.vmap(per_leaf, (None, 0, 0, 0, None))
+    bound = jax.vmap(jax.vmap(lower_bound, (0, None)), (0, None))(problems(tree, cand, x, r, cons), wts)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
+    solve = jax.vmap(jax.vmap(solve_leaf, (0, None, 0, None, None, None, None)),
+                     (0, None, 0, None, None, None, None))
+    rows = jnp.arange(S)[:, None]
 
     def cond(carry):
-        c, best_j, _, _ = carry
-        next_bound = jax.lax.dynamic_index_in_dim(bound, c * P, keepdims=False)
-        return (c < chunks) & (next_bound < jnp.minimum(best_j[k - 1], ceiling))
+        return jnp.any(carry[-1])
 
     def body(carry):
-        c, best_j, best_x, best_leaf = carry
-        sl = lambda a: jax.lax.dynamic_slice_in_dim(a, c * P, P)
-        sub: LeafProblem = jax.tree_util.tree_map(sl, probs)
-        sub_leaf = sl(leaves)
-        x_new = jax.vmap(solve_leaf, (0, None, 0, None, None, None, None))(
-            sub, wts, curvature[sub_leaf], solver, contrast, output_bounded, sparse)
-        j = jax.vmap(objective, (0, 0, None))(sub, x_new, wts)
-        e = sub.e0 + jnp.einsum("pnm,pm->pn", sub.coef, x_new - sub.x)
-        ok = sub.feasible & jnp.isfinite(sl(bound)) & jax.vmap(output_bounds_met, (0, None, 0))(sub, wts, e)
+        remaining, best_j, best_x, best_leaf, active = carry
+        neg_bound, pos = jax.lax.top_k(-remaining, P)                 # (S, P)
+        leaves = jnp.take_along_axis(cand, pos, axis=1)
+        sub: LeafProblem = problems(tree, leaves, x, r, cons)
+        x_new = solve(sub, wts, curvature[leaves], solver, contrast, output_bounded, sparse)
+        j = jax.vmap(jax.vmap(objective, (0, 0, None)), (0, 0, None))(sub, x_new, wts)
+        e = sub.e0 + jnp.einsum("spnm,spm->spn", sub.coef, x_new - sub.x)
+        met = jax.vmap(jax.vmap(output_bounds_met, (0, None, 0)), (0, None, 0))(sub, wts, e)
+        ok = sub.feasible & jnp.isfinite(neg_bound) & met
         if contrast:
-            ok = ok & jnp.any(jnp.abs(x_new - x) > wts.change_tol, axis=-1) & (j < ceiling)
-        j = jnp.where(ok, j, jnp.inf)
-        all_j = jnp.concatenate([best_j, j])
-        all_x = jnp.concatenate([best_x, x_new])
-        all_leaf = jnp.concatenate([best_leaf, sub_leaf])
-        neg, top = jax.lax.top_k(-all_j, k)
-        return c + 1, -neg, all_x[top], all_leaf[top]
+            ok = ok & jnp.any(jnp.abs(x_new - x[:, None, :]) > wts.change_tol, axis=-1)
+            ok = ok & (j < ceiling[:, None])
+        j = jnp.where(ok & active[:, None], j, jnp.inf)
+        neg, top = jax.lax.top_k(-jnp.concatenate([best_j, j], axis=1), k)
+        best_x = jnp.take_along_axis(jnp.concatenate([best_x, x_new], axis=1), top[..., None], axis=1)
+        best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, leaves], axis=1), top, axis=1)
+        best_j = -neg
+        remaining = remaining.at[rows, pos].set(jnp.inf)
+        threshold = jnp.minimum(best_j[:, k - 1], ceiling)
+        active = active & (jnp.min(remaining, axis=1) < threshold)
+        return remaining, best_j, best_x, best_leaf, active
 
-    init = (jnp.int32(0), jnp.full((k,), jnp.inf), jnp.zeros((k, x.shape[0]), x.dtype),
-            jnp.full((k,), -1, jnp.int32))
-    _, best_j, best_x, best_leaf = jax.lax.while_loop(cond, body, init)
-    return best_x, best_leaf, best_j, jnp.isfinite(bound[0])
+    first = jnp.min(bound, axis=1)
+    init = (bound, jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype),
+            jnp.full((S, k), -1, jnp.int32), first < ceiling)
+    _, best_j, best_x, best_leaf, _ = jax.lax.while_loop(cond, body, init)
+    return best_x, best_leaf, best_j, jnp.isfinite(first)
 
 
 def _pad_rows(a, pad):

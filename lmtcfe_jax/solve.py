@@ -90,6 +90,52 @@ def vertex_search(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
     return values[jnp.arange(m), digits[jnp.argmin(score)]]
 
 
+def single_output_target(p: LeafProblem, wts: Weights) -> jax.Array:
+    """Exact minimiser for target mode with one output, no output bounds, no L0: (m,).
+
+    From d0 = clip(0, box - x), reaching a change t of c.d towards the target costs a
+    piecewise-linear convex amount: coordinates are used in order of cost per unit of
+    output, w_j/|c_j|, each up to its room in the box. The optimum stops where that
+    marginal cost meets the marginal gain 2 beta v |E - t| (E the residual at d0). Each
+    coordinate's share follows from the room of the cheaper ones, no sort needed.
+    """
+    d_lower, d_upper = p.lower - p.x, p.upper - p.x
+    d0 = jnp.clip(0.0, d_lower, d_upper)
+    c = p.coef[0]
+    residual = p.e0[0] + c @ d0
+    direction = -jnp.sign(residual)                                # move c.d this way
+    towards = direction * jnp.sign(c)                              # each d_j's direction
+    room = jnp.where(towards > 0, d_upper - d0, d0 - d_lower) * jnp.abs(c)
+    room = jnp.where(c != 0, room, 0.0)
+    ratio = jnp.where(c != 0, wts.feature / jnp.where(c != 0, jnp.abs(c), 1.0), jnp.inf)
+    m = c.shape[0]
+    index = jnp.arange(m)
+    cheaper = (ratio[None, :] < ratio[:, None]) | ((ratio[None, :] == ratio[:, None]) & (index[None, :] < index[:, None]))
+    used_before = jnp.sum(jnp.where(cheaper, room[None, :], 0.0), axis=1)
+    gain = 2 * wts.quadratic * wts.output[0]
+    stop = jnp.abs(residual) - jnp.where(gain > 0, ratio / jnp.where(gain > 0, gain, 1.0), jnp.inf)
+    used = jnp.clip(stop - used_before, 0.0, room)
+    move = jnp.where(c != 0, towards * used / jnp.where(c != 0, jnp.abs(c), 1.0), 0.0)
+    return jnp.clip(p.x + d0 + move, p.lower, p.upper)
+
+
+def subset_enumeration(p: LeafProblem, wts: Weights, solve) -> jax.Array:
+    """Exact L0 handling for small m: solve the L1 problem with each subset of features
+    free (the others held at x, where the box allows), keep the best full J: (m,)."""
+    m = p.x.shape[0]
+    masks = jnp.asarray((np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1, bool)
+
+    def restricted(free):
+        held_ok = (p.lower <= p.x) & (p.x <= p.upper)
+        q = p._replace(lower=jnp.where(free, p.lower, p.x), upper=jnp.where(free, p.upper, p.x))
+        x_new = solve(q)
+        possible = jnp.all(free | held_ok)
+        return x_new, jnp.where(possible, objective(p, x_new, wts), jnp.inf)
+
+    x_all, j_all = jax.vmap(restricted)(masks)
+    return x_all[jnp.argmin(j_all)]
+
+
 def _prox(z, step, wts: Weights, sparsity, d_lower, d_upper):
     """Exact prox of step*(w|d| + sparsity [d != 0]) + box indicator, per coordinate."""
     u = jnp.clip(jnp.sign(z) * jnp.maximum(jnp.abs(z) - step * wts.feature, 0.0), d_lower, d_upper)
@@ -218,6 +264,10 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
             return vertex
         # Nonconvex with output bounds: descend from the best vertex and from the state.
         starts = (vertex, nearest)
+    elif p.e0.shape[0] == 1 and not output_bounded:
+        exact = lambda q: single_output_target(q, wts)
+        return subset_enumeration(p, wts, exact) if sparse and m <= opts.max_enumeration_dim else (
+            exact(p) if not sparse else proximal_gradient(p, wts, curvature, exact(p), opts, False, True))
     elif sparse:
         # L0 makes the problem nonconvex: descend from the state and from the L1 optimum.
         starts = (nearest, proximal_gradient(p, wts, curvature, nearest, opts, output_bounded, False))
