@@ -55,6 +55,7 @@ class Explanation:
       valid: (B, k) bool.
       changed: (B, k, m) bool, features that changed.
       status: (B,) int32, a :class:`Status`.
+      states: (B, m) the states explained, as given.
       state_leaf: (B,) leaf of each state.
       reference_output: (B, n) y at the states (black box if given, else tree).
       target: (B, n) the target outputs in target mode, else None.
@@ -70,6 +71,7 @@ class Explanation:
     valid: jax.Array
     changed: jax.Array
     status: jax.Array
+    states: jax.Array
     state_leaf: jax.Array
     reference_output: jax.Array
     target: jax.Array | None
@@ -244,7 +246,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     return Explanation(
         x_cf=x_cf, y_cf_tree=y_cf_tree, y_cf_black_box=y_cf_bb, fidelity_gap=gap,
         target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, valid=valid,
-        changed=changed, status=status, state_leaf=state_leaf, reference_output=y_ref,
+        changed=changed, status=status, states=states, state_leaf=state_leaf, reference_output=y_ref,
         target=None if contrast else target)
 
 
