@@ -43,30 +43,29 @@ def _box():
 
 @st.composite
 def problems(draw, allow_output_bounds=True):
-    """A batch of states and explain options on the fixed tree."""
+    """A batch of states and explain options on the fixed tree. Hypothesis draws the
+    structure (mode, which constraints) and a seed; numpy draws the values from it, so
+    every example has diverse states even when derandomized."""
     lo, hi = _box()
     span = hi - lo
-    u = draw(st.lists(st.floats(-0.1, 1.1, allow_nan=False), min_size=B * M,
-                      max_size=B * M))
-    states = (lo + np.asarray(u, np.float64).reshape(B, M) * span).astype(np.float32)
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    margin = draw(st.sampled_from([0.0, 0.0, 0.1]))  # sometimes states outside the data box
+    states = rng.uniform(lo - margin * span, hi + margin * span, (B, M)).astype(np.float32)
     mode = draw(st.sampled_from(["contrast", "target"]))
-    kw = dict(mode=mode, sparsity=0.1, num_explanations=2)
+    kw = dict(mode=mode, sparsity=draw(st.sampled_from([0.02, 0.1])), num_explanations=2)
     if draw(st.booleans()):
-        a = np.asarray(draw(st.lists(st.floats(0.0, 0.4), min_size=M, max_size=M)))
-        b = np.asarray(draw(st.lists(st.floats(0.6, 1.0), min_size=M, max_size=M)))
+        a, b = rng.uniform(0.0, 0.3, M), rng.uniform(0.7, 1.0, M)
         kw["input_bounds"] = ((lo + a * span).astype(np.float32), (lo + b * span).astype(np.float32))
-    imm = np.asarray(draw(st.lists(st.booleans(), min_size=M, max_size=M)))
-    if imm.any() and not imm.all():
-        kw["immutable"] = imm
+    if draw(st.booleans()):
+        kw["immutable"] = np.arange(M) == draw(st.integers(0, M - 1))
     y = np.asarray(_tree().predict(states), np.float64)
     scale = np.asarray(_tree().output_scale, np.float64)
     if mode == "target":
-        shift = np.asarray(draw(st.lists(st.floats(-1, 1), min_size=B * N, max_size=B * N)))
-        kw["target"] = (y + shift.reshape(B, N) * scale).astype(np.float32)
+        kw["target"] = (y + rng.uniform(-1, 1, (B, N)) * scale).astype(np.float32)
     if allow_output_bounds and draw(st.booleans()):
         centre = np.median(y, axis=0)
-        lo_o = centre - np.asarray(draw(st.lists(st.floats(0.05, 0.5), min_size=N, max_size=N))) * scale
-        hi_o = centre + np.asarray(draw(st.lists(st.floats(0.05, 0.5), min_size=N, max_size=N))) * scale
+        lo_o = centre - rng.uniform(0.05, 0.5, N) * scale
+        hi_o = centre + rng.uniform(0.05, 0.5, N) * scale
         lo_o[draw(st.integers(0, N - 1))] = -np.inf   # one side open
         kw["output_bounds"] = (lo_o.astype(np.float32), hi_o.astype(np.float32))
     return states, kw
