@@ -93,9 +93,11 @@ def main():
             result["cases"][name] = {"inputs": X.shape[1], "outputs": Y.shape[1], "linear_tree": lt}
             print(name, json.dumps(lt, default=float), flush=True)
             continue
-        ours = fit_ours(X, Y, Xt, Yt, lt["leaves"], min_samples_leaf=20, n_thresholds=64)
-        case = {"inputs": X.shape[1], "outputs": Y.shape[1], "linear_tree": lt, "ours": ours,
-                "speedup": lt["wall_s"] / ours["wall_s"], "r2_difference": ours["r2"] - lt["r2"]}
+        case = {"inputs": X.shape[1], "outputs": Y.shape[1], "linear_tree": lt}
+        if "leaves" in lt:  # else linear-tree was stopped unfinished: wall_s is a lower bound
+            ours = fit_ours(X, Y, Xt, Yt, lt["leaves"], min_samples_leaf=20, n_thresholds=64)
+            case.update(ours=ours, speedup=lt["wall_s"] / ours["wall_s"],
+                        r2_difference=ours["r2"] - lt["r2"])
         if name == "8x5":
             case["ours_312_leaves"] = fit_ours(X, Y, Xt, Yt, 312, min_samples_leaf=20, n_thresholds=64)
         result["cases"][name] = case
