@@ -17,6 +17,7 @@ feasible box; ``explain`` vmaps them over candidate leaves and states.
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -31,9 +32,10 @@ class SolverOptions(NamedTuple):
 
     max_enumeration_dim: int = 6   # enumerate 3^m vertices up to this m
     search_sweeps: int = 4         # coordinate sweeps of vertex_search
-    iterations: int = 300          # proximal-gradient steps in all
-    lagrangian_rounds: int = 5     # augmented-Lagrangian multiplier updates (output bounds)
-    projection_cycles: int = 50    # Dykstra cycles onto box and output bounds
+    iterations: int = 300          # proximal-gradient steps (per multiplier round with output bounds)
+    lagrangian_rounds: int = 10    # augmented-Lagrangian multiplier updates (output bounds)
+    projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
+    max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
 
 
 def _vertex_choices(p: LeafProblem, wts: Weights):
@@ -60,6 +62,57 @@ def vertex_enumeration(p: LeafProblem, wts: Weights) -> jax.Array:
     best = jnp.argmin(score)
     digits = (best // (3 ** np.arange(m - 1, -1, -1))) % 3
     return values[jnp.arange(m), digits]
+
+
+def polytope_vertices(p: LeafProblem, wts: Weights, max_points: int):
+    """Contrast mode with output bounds: J is concave on every orthant piece of the
+    polytope {box, lo <= y' <= hi}, so its minimum is at a vertex of such a piece. A
+    vertex has every coordinate at x_j, a lower or an upper bound, except r coordinates
+    fixed by r active output bounds. Enumerates them for r = 0..min(n, m) while the count
+    stays within ``max_points`` (exact when all r fit) and returns the best point meeting
+    the bounds and its J (+inf where none): (m,), ()."""
+    values, _, _ = _vertex_choices(p, wts)
+    m, n = p.x.shape[0], p.e0.shape[0]
+    points = [_grid_points(values, list(range(m)))]
+    count = 3 ** m
+    for r in range(1, min(n, m) + 1):
+        combos = list(itertools.product(itertools.combinations(range(m), r),
+                                        itertools.combinations(range(n), r),
+                                        itertools.product((0, 1), repeat=r)))
+        if count + len(combos) * 3 ** (m - r) > max_points:
+            break
+        count += len(combos) * 3 ** (m - r)
+        for free, outputs, sides in combos:
+            held = [j for j in range(m) if j not in free]
+            grid = _grid_points(values, held)                       # (G, m), free cols = x
+            a = p.coef[np.array(outputs)][:, np.array(free)]        # (r, r)
+            bound = jnp.where(np.array(sides) == 1, p.e_upper[np.array(outputs)],
+                              p.e_lower[np.array(outputs)])
+            rest = p.e0[np.array(outputs)] + (grid - p.x) @ p.coef[np.array(outputs)].T  # (G, r)
+            det = jnp.linalg.det(a)
+            safe = jnp.where(jnp.abs(det) > 1e-12, a, jnp.eye(r, dtype=a.dtype))
+            d_free = jnp.linalg.solve(safe, (bound - rest).T).T     # (G, r)
+            d_free = jnp.where((jnp.abs(det) > 1e-12) & jnp.isfinite(bound), d_free, jnp.nan)
+            points.append(grid.at[:, np.array(free)].set(p.x[np.array(free)] + d_free))
+    candidates = jnp.concatenate(points, axis=0)
+    inside = jnp.all((candidates >= p.lower) & (candidates <= p.upper), axis=1)
+    candidates = jnp.clip(jnp.nan_to_num(candidates), p.lower, p.upper)
+    e = p.e0 + (candidates - p.x) @ p.coef.T
+    met = jax.vmap(output_bounds_met, (None, None, 0))(p, wts, e)
+    score = jax.vmap(objective, (None, 0, None))(p, candidates, wts)
+    score = jnp.where(inside & met, score, jnp.inf)
+    best = jnp.argmin(score)
+    return candidates[best], score[best]
+
+
+def _grid_points(values: jax.Array, coords: list) -> jax.Array:
+    """All points with each coordinate in ``coords`` at one of its three candidate values
+    and the others at x (the middle value): (3^len(coords), m)."""
+    m = values.shape[0]
+    digits = np.ones((3 ** len(coords), m), np.int64)
+    if coords:
+        digits[:, coords] = np.array(list(itertools.product(range(3), repeat=len(coords))))
+    return values[np.arange(m)[None, :], digits]
 
 
 def vertex_search(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
@@ -173,11 +226,11 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
     """
     sparsity = wts.sparsity if sparse else 0.0
     d_lower, d_upper = p.lower - p.x, p.upper - p.x
-    rho = 10.0 * jnp.maximum(jnp.abs(wts.quadratic), 1.0) if output_bounded else 0.0
+    rho = 100.0 * jnp.maximum(jnp.abs(wts.quadratic), 1.0) if output_bounded else 0.0
     lipschitz = (2 * jnp.abs(wts.quadratic) + rho) * curvature + 1e-12
     step = 1.0 / lipschitz
     rounds = opts.lagrangian_rounds if output_bounded else 1
-    per_round = max(opts.iterations // rounds, 1)
+    per_round = opts.iterations
     accelerate = (wts.quadratic > 0) & (not sparse)
 
     def grad(d, mu_lo, mu_hi):
@@ -262,8 +315,10 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
                   else vertex_search(p, wts, opts.search_sweeps))
         if not output_bounded:
             return vertex
-        # Nonconvex with output bounds: descend from the best vertex and from the state.
-        starts = (vertex, nearest)
+        # Nonconvex with output bounds: the best polytope vertex found, and descents from
+        # it, from the best unconstrained vertex and from the state.
+        corner, _ = polytope_vertices(p, wts, opts.max_polytope_points)
+        starts = (corner, vertex, nearest)
     elif p.e0.shape[0] == 1 and not output_bounded:
         exact = lambda q: single_output_target(q, wts)
         return subset_enumeration(p, wts, exact) if sparse and m <= opts.max_enumeration_dim else (
@@ -275,8 +330,8 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
         starts = (nearest,)
     candidates = [proximal_gradient(p, wts, curvature, s, opts, output_bounded, sparse)
                   for s in starts]
-    if not contrast and sparse:
-        candidates.append(starts[1])
+    if contrast or sparse:
+        candidates.extend(starts[:1] if contrast else starts[1:])
     scores = jnp.stack([_penalised(p, wts, c) for c in candidates])
     return jnp.stack(candidates)[jnp.argmin(scores)]
 
@@ -288,6 +343,6 @@ def _penalised(p: LeafProblem, wts: Weights, x_new: jax.Array) -> jax.Array:
 
 
 def output_bounds_met(p: LeafProblem, wts: Weights, e: jax.Array) -> jax.Array:
-    """Output bounds hold to 1e-5 output scales (float32 rounding)."""
-    tol = 1e-5 / jnp.sqrt(wts.output)
+    """Output bounds hold to 1e-4 output scales (float32 rounding, projection accuracy)."""
+    tol = 1e-4 / jnp.sqrt(wts.output)
     return jnp.all((e >= p.e_lower - tol) & (e <= p.e_upper + tol))

@@ -1,0 +1,123 @@
+"""explain(): argument checking, use inside a user's jit, black-box verification, CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lmtcfe_jax import Status, explain
+from lmtcfe_jax.cli import main as cli_main
+from lmtcfe_jax.synthetic import fit_tree, make_function
+
+M, N = 3, 2
+
+
+@pytest.fixture(scope="module")
+def setup():
+    f = make_function(M, N, seed=3)
+    tree = fit_tree(f, M, 24, num_samples=4000, seed=3)
+    states = np.random.default_rng(0).uniform(-1, 1, (16, M)).astype(np.float32)
+    return f, tree, states
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(mode="sideways"), ValueError, "unknown mode 'sideways'"),
+    (dict(ordering="random"), ValueError, "unknown ordering"),
+    (dict(mode="target"), ValueError, "target mode needs a target"),
+    (dict(mode="target", target=[1.0, 2.0, 3.0]), ValueError, r"target of shape \(2,\) or \(16, 2\)"),
+    (dict(target=[1.0, 2.0]), ValueError, "only used in target mode"),
+    (dict(candidates=0), ValueError, "candidates"),
+    (dict(candidates="some"), ValueError, "candidates"),
+    (dict(num_explanations=0), ValueError, "num_explanations"),
+    (dict(num_explanations=5, candidates=3), ValueError, "num_explanations"),
+    (dict(alpha=-1.0), ValueError, "alpha"),
+    (dict(input_bounds=([1, 1, 1], [0, 0, 0])), ValueError, "lower exceeds upper at index"),
+    (dict(input_bounds=([0, 0], [1, 1])), ValueError, r"input_bounds lower and upper of shape \(3,\)"),
+    (dict(input_bounds=([-np.inf] * 3, [np.inf] * 3)), ValueError, "finite input_bounds"),
+    (dict(output_bounds=([0.0, 0.0], [-1.0, 1.0])), ValueError, "output_bounds: lower exceeds upper"),
+    (dict(immutable=[5]), ValueError, "immutable feature indices in 0..2"),
+    (dict(feature_scale=[1.0, 0.0, 1.0]), ValueError, "feature_scale to be positive"),
+    (dict(black_box="policy"), TypeError, "black_box to be a callable"),
+    (dict(black_box=lambda x: x[:, :1] * jnp.ones((1, 3))), ValueError, r"black_box to map"),
+])
+def test_malformed_calls_name_the_problem(setup, kwargs, error, match):
+    _, tree, states = setup
+    with pytest.raises(error, match=match):
+        explain(tree, states, **kwargs)
+
+
+def test_malformed_states(setup):
+    _, tree, states = setup
+    with pytest.raises(ValueError, match=r"states of shape \(B, 3\), got \(16, 4\)"):
+        explain(tree, np.zeros((16, 4)))
+    with pytest.raises(ValueError, match=r"states of shape \(B, 3\), got \(3,\)"):
+        explain(tree, states[0])
+    with pytest.raises(TypeError, match="numeric array"):
+        explain(tree, np.array([["a", "b", "c"]]))
+    with pytest.raises(ValueError, match="empty batch"):
+        explain(tree, np.zeros((0, 3)))
+    with pytest.raises(TypeError, match="FlatTree"):
+        explain("tree", states)
+
+
+def test_inside_a_users_jit_equals_eager(setup):
+    f, tree, states = setup
+
+    @jax.jit
+    def evaluation_step(tree, states, target):
+        result = explain(tree, states, mode="target", target=target, black_box=f, num_explanations=2)
+        return result.objective, result.x_cf, result.status
+
+    target = jnp.asarray([0.3, -0.2])
+    j_jit, x_jit, s_jit = evaluation_step(tree, jnp.asarray(states), target)
+    eager = explain(tree, states, mode="target", target=target, black_box=f, num_explanations=2)
+    np.testing.assert_array_equal(np.asarray(s_jit), np.asarray(eager.status))
+    np.testing.assert_allclose(np.asarray(j_jit), np.asarray(eager.objective), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(x_jit), np.asarray(eager.x_cf), rtol=1e-6)
+
+
+def test_black_box_verification(setup):
+    f, tree, states = setup
+    target = np.asarray(f(states[:1]))[0] + 0.1
+    result = explain(tree, states, mode="target", target=target, black_box=f, target_tolerance=0.05)
+    valid = np.asarray(result.valid[:, 0])
+    assert valid.all()
+    y_bb = np.asarray(f(np.asarray(result.x_cf[:, 0])))
+    np.testing.assert_allclose(np.asarray(result.y_cf_black_box[:, 0]), y_bb, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(result.fidelity_gap[:, 0]),
+                               np.abs(np.asarray(result.y_cf_tree[:, 0]) - y_bb), rtol=1e-4, atol=1e-5)
+    scale = np.asarray(tree.output_scale)
+    expected_met = np.all(np.abs(y_bb - target) <= 0.05 * scale, axis=1)
+    np.testing.assert_array_equal(np.asarray(result.target_met[:, 0]), expected_met)
+    np.testing.assert_allclose(np.asarray(result.reference_output), np.asarray(f(states)), rtol=1e-4, atol=1e-5)
+
+
+def test_contrast_reference_is_the_black_box(setup):
+    f, tree, states = setup
+    result = explain(tree, states, black_box=f)
+    np.testing.assert_allclose(np.asarray(result.reference_output), np.asarray(f(states)), rtol=1e-4, atol=1e-5)
+    assert result.target_met is None and result.target is None
+    ok = np.asarray(result.status) == Status.OK
+    assert np.all(np.asarray(result.changed[ok, 0]).any(axis=1))
+
+
+def test_cli_main_job_runs_and_writes_results(tmp_path, capsys):
+    out = tmp_path / "out"
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text("leaves: 16\nfit_rounds: 0\nfit_samples: 3000\nstates: 64\nexamples: 2\n")
+    assert cli_main(["explain", "--config", str(cfg), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "states_per_s" in printed and "had " in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["states"] == 64 and sum(summary["status"].values()) == 64
+    with np.load(out / "results.npz", allow_pickle=False) as arrays:
+        assert arrays["x_cf"].shape == (64, 1, 4)
+
+
+def test_cli_rejects_unknown_config_keys(tmp_path):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("leavez: 16\n")
+    with pytest.raises(SystemExit, match="unknown keys"):
+        cli_main(["explain", "--config", str(cfg)])
