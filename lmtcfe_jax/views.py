@@ -1,0 +1,104 @@
+"""Feature views: the coordinates a controller is explained in.
+
+A counterfactual says "had the state been Δs different"; which coordinates *s* are is a
+choice. A :class:`FeatureView` maps its ``k`` features to the policy's observation and back,
+so the black box explained in that view is ``policy ∘ view.to_observation``.
+
+The pendulum (observation (cos θ, sin θ, θ̇)) has two views:
+
+* ``"xy"``: (cos θ, sin θ, θ̇), the observation itself (identity maps);
+* ``"theta"``: (θ, θ̇) with θ ∈ [−π, π] (0 = upright); ``from_observation`` takes
+  θ = atan2(sin θ, cos θ).
+
+``get("pendulum", "theta")`` returns a view.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureView:
+    """Features of one view of an environment's state.
+
+    Attributes:
+      name: the view's name.
+      feature_names, feature_units: (k,) strings.
+      to_observation: jit-able (B, k) features -> (B, obs_size) observations.
+      from_observation: jit-able (B, obs_size) observations -> (B, k) features.
+      lower, upper: (k,) bounds of the features over the state space (for explanations'
+        input bounds), float32 arrays.
+    """
+
+    name: str
+    feature_names: tuple[str, ...]
+    feature_units: tuple[str, ...]
+    to_observation: Callable[[jax.Array], jax.Array]
+    from_observation: Callable[[jax.Array], jax.Array]
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def num_features(self) -> int:
+        return len(self.feature_names)
+
+    def black_box(self, policy: Callable[[jax.Array], jax.Array]) -> Callable[[jax.Array], jax.Array]:
+        """``policy ∘ to_observation``: (B, k) features -> the policy's (B, n) actions."""
+        to_obs = self.to_observation
+
+        def f(x):
+            return policy(to_obs(x))
+
+        return f
+
+
+def _identity(x):
+    return jnp.asarray(x)
+
+
+def _theta_to_obs(x):
+    x = jnp.asarray(x)
+    return jnp.stack([jnp.cos(x[..., 0]), jnp.sin(x[..., 0]), x[..., 1]], axis=-1)
+
+
+def _obs_to_theta(obs):
+    obs = jnp.asarray(obs)
+    return jnp.stack([jnp.arctan2(obs[..., 1], obs[..., 0]), obs[..., 2]], axis=-1)
+
+
+_MAX_SPEED = 8.0  # Pendulum-v1's velocity clip
+
+_VIEWS = {
+    ("pendulum", "xy"): FeatureView(
+        name="xy", feature_names=("cos_theta", "sin_theta", "theta_dot"),
+        feature_units=("", "", "rad/s"), to_observation=_identity, from_observation=_identity,
+        lower=np.array([-1.0, -1.0, -_MAX_SPEED], np.float32),
+        upper=np.array([1.0, 1.0, _MAX_SPEED], np.float32)),
+    ("pendulum", "theta"): FeatureView(
+        name="theta", feature_names=("theta", "theta_dot"), feature_units=("rad", "rad/s"),
+        to_observation=_theta_to_obs, from_observation=_obs_to_theta,
+        lower=np.array([-np.pi, -_MAX_SPEED], np.float32),
+        upper=np.array([np.pi, _MAX_SPEED], np.float32)),
+}
+
+
+def get(env: str, view: str) -> FeatureView:
+    """The feature view ``view`` of environment ``env`` (``get("pendulum", "xy")``)."""
+    if (env, view) not in _VIEWS:
+        known = sorted(v for e, v in _VIEWS if e == env)
+        raise ValueError(f"no view {view!r} of {env!r}; known: {known or sorted({e for e, _ in _VIEWS})}")
+    return _VIEWS[(env, view)]
+
+
+def names(env: str) -> list[str]:
+    """The views of ``env``."""
+    return [v for e, v in _VIEWS if e == env]
+
+
+__all__ = ["FeatureView", "get", "names"]
