@@ -1,0 +1,160 @@
+"""Training, export and evaluation of the shipped PPO policies (used by scripts/train_pendulum.py).
+
+Nothing here runs at import time; brax's PPO is imported only when training.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lmtcfe_jax import envs
+from lmtcfe_jax.policies import io
+
+
+def network_factory(network_cfg: dict[str, Any]):
+    """brax ``make_ppo_networks`` with the configured layer sizes and activation."""
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    from lmtcfe_jax.policies.networks import ACTIVATIONS
+    return functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=tuple(network_cfg["policy_hidden_layer_sizes"]),
+        value_hidden_layer_sizes=tuple(network_cfg["value_hidden_layer_sizes"]),
+        activation=ACTIVATIONS[network_cfg.get("activation", "swish")])
+
+
+def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print):
+    """Run ``brax.training.agents.ppo.train`` with ``cfg["ppo"]``.
+
+    Returns (make_policy, params, metrics, seconds, history); params are brax's
+    (normalizer, policy, value) parameters."""
+    from brax.training.agents.ppo import train as ppo
+
+    env = envs.make(cfg["env"])
+    history = []
+    start = time.perf_counter()
+
+    def progress_fn(step, metrics):
+        row = {"step": int(step), "seconds": round(time.perf_counter() - start, 1)}
+        for k in ("eval/episode_reward", "eval/episode_reward_std"):
+            if k in metrics:
+                row[k.split("/")[-1]] = float(metrics[k])
+        history.append(row)
+        progress(f"step {row['step']:>9,d}  {row['seconds']:7.1f} s  "
+                 f"eval return {row.get('episode_reward', float('nan')):8.2f} "
+                 f"± {row.get('episode_reward_std', float('nan')):.2f}")
+
+    make_policy, params, metrics = ppo.train(
+        environment=env, episode_length=int(cfg["episode_length"]), seed=int(cfg["seed"]),
+        network_factory=network_factory(cfg["network"]), progress_fn=progress_fn, **cfg["ppo"])
+    return make_policy, params, metrics, time.perf_counter() - start, history
+
+
+def export_policy(path, params, cfg: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+    """Write brax PPO params (normalizer, policy, value) as a policy file (io.save_policy)."""
+    env = envs.make(cfg["env"])
+    normalizer = params[0]
+    norm = None
+    if cfg["ppo"].get("normalize_observations", False):
+        norm = (np.asarray(normalizer.mean), np.asarray(normalizer.std))
+    desc = {
+        "env": cfg["env"], "obs_size": env.observation_size, "action_size": env.action_size,
+        "action_scale": env.max_torque, "action_units": "N·m",
+        "hidden_layer_sizes": list(cfg["network"]["policy_hidden_layer_sizes"]),
+        "activation": cfg["network"].get("activation", "swish"),
+        "distribution": "tanh_normal",
+        "deterministic_action": "action_scale * tanh(mean), mean = first action_size outputs "
+                                "of the MLP on (obs - normalizer/mean) / normalizer/std",
+        "observation_names": ["cos_theta", "sin_theta", "theta_dot"],
+        **(extra or {}),
+    }
+    io.save_policy(path, desc, jax.device_get(params[1]), norm)
+
+
+def rollout_returns(policy: Callable, key: jax.Array, episodes: int, name: str = "pendulum",
+                    episode_length: int | None = None):
+    """Undiscounted returns of ``episodes`` episodes of the deterministic ``policy``
+    (obs (B, 3) -> torque (B, 1) N·m) from the reset distribution, in the JAX env.
+
+    Returns (returns (episodes,), initial states (episodes, 2) θ, θ̇)."""
+    env = envs.make(name)
+    T = envs.EPISODE_LENGTHS[name] if episode_length is None else episode_length
+
+    @jax.jit
+    def run(key):
+        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+        init = jnp.stack([state.pipeline_state.theta, state.pipeline_state.theta_dot], -1)
+
+        def body(state, _):
+            torque = policy(state.obs)
+            state = jax.vmap(env.step_torque)(state, torque)
+            return state, state.reward
+
+        _, rewards = jax.lax.scan(body, state, None, length=T)
+        return rewards.sum(0), init
+
+    returns, init = run(key)
+    return np.asarray(returns, np.float64), np.asarray(init, np.float64)
+
+
+def gymnasium_returns(policy: Callable, initial_states, episode_length: int = 200):
+    """Returns of ``policy`` in gymnasium's Pendulum-v1 (through its TimeLimit) from the given
+    (θ, θ̇) initial states, set directly in ``env.unwrapped.state``."""
+    import gymnasium as gym
+
+    env = gym.make("Pendulum-v1")
+    f = jax.jit(policy)
+    out = []
+    for i, (th, thdot) in enumerate(np.asarray(initial_states, np.float64)):
+        env.reset(seed=i)
+        env.unwrapped.state = np.array([th, thdot])
+        obs = np.array([np.cos(th), np.sin(th), thdot], np.float32)
+        total, steps = 0.0, 0
+        while True:
+            torque = np.asarray(f(obs[None]), np.float32)[0]
+            obs, reward, terminated, truncated, _ = env.step(torque)
+            total += float(reward)
+            steps += 1
+            if terminated or truncated:
+                break
+        assert steps == episode_length, steps
+        out.append(total)
+    env.close()
+    return np.asarray(out)
+
+
+def on_policy_sampler(policy: Callable, view, name: str = "pendulum",
+                      episode_length: int | None = None):
+    """``sampler(key, num) -> (num, k)`` states visited by the deterministic ``policy``
+    (obs -> torque N·m) in episodes from the reset distribution, in feature view ``view``.
+
+    Runs ``ceil(num / T)`` whole episodes of T steps (every visited state, the initial one
+    included, the last one not) and returns a random subset of ``num`` of them."""
+    env = envs.make(name)
+    T = envs.EPISODE_LENGTHS[name] if episode_length is None else episode_length
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def visited(key, episodes):
+        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+        def body(state, _):
+            obs = state.obs
+            return jax.vmap(env.step_torque)(state, policy(obs)), obs
+
+        _, obs = jax.lax.scan(body, state, None, length=T)
+        return obs.reshape(-1, obs.shape[-1])
+
+    def sampler(key, num):
+        k_roll, k_pick = jax.random.split(key)
+        episodes = -(-int(num) // T)
+        obs = visited(k_roll, episodes)
+        pick = jax.random.permutation(k_pick, obs.shape[0])[: int(num)]
+        return np.asarray(view.from_observation(obs[pick]), np.float32)
+
+    return sampler

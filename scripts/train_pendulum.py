@@ -1,0 +1,95 @@
+#!/usr/bin/env python
+"""Train the pendulum PPO policy with brax and ship it inside the package.
+
+    python scripts/train_pendulum.py                   # train (configs/pendulum.yaml), export, evaluate
+    python scripts/train_pendulum.py --evaluate-only   # re-evaluate the shipped weights
+
+Writes lmtcfe_jax/policies/pendulum/policy.npz (flat arrays + JSON description, no pickle),
+training.json (settings, time, eval history) and evaluation.json (mean return of the
+deterministic policy over 100 episodes in the JAX env, and a gymnasium cross-check).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lmtcfe_jax import policies  # noqa: E402
+from lmtcfe_jax.policies import train  # noqa: E402
+
+
+def evaluate(out: Path, cfg: dict) -> dict:
+    policy = policies.load(path=out / "policy.npz")
+    ev = cfg["evaluation"]
+    t0 = time.perf_counter()
+    returns, init = train.rollout_returns(policy, jax.random.PRNGKey(ev["seed"]), ev["episodes"],
+                                          cfg["env"], cfg["episode_length"])
+    seconds = time.perf_counter() - t0
+    k = int(ev["gymnasium_episodes"])
+    gym_returns = train.gymnasium_returns(policy, init[:k], cfg["episode_length"])
+    record = {
+        "env": "pendulum (pure-JAX port of gymnasium Pendulum-v1, 200-step episodes)",
+        "policy": "deterministic: 2 * tanh(mean) N·m",
+        "episodes": int(ev["episodes"]), "seed": int(ev["seed"]),
+        "mean_return": float(returns.mean()), "std_return": float(returns.std()),
+        "min_return": float(returns.min()), "max_return": float(returns.max()),
+        "median_return": float(np.median(returns)),
+        "returns": [round(float(r), 4) for r in returns],
+        "gymnasium_crosscheck": {
+            "episodes": k, "initial_states_theta_thetadot": init[:k].round(6).tolist(),
+            "jax_returns": [float(r) for r in returns[:k]],
+            "gymnasium_returns": [float(r) for r in gym_returns],
+            "max_abs_difference": float(np.abs(gym_returns - returns[:k]).max()),
+        },
+        "rollout_seconds_including_compile": round(seconds, 2),
+    }
+    with open(out / "evaluation.json", "w") as fh:
+        json.dump(record, fh, indent=1)
+    print(f"evaluation over {record['episodes']} episodes: mean return {record['mean_return']:.2f} "
+          f"± {record['std_return']:.2f} (min {record['min_return']:.2f}, max {record['max_return']:.2f})")
+    print(f"gymnasium cross-check ({k} episodes): max |Δ return| "
+          f"{record['gymnasium_crosscheck']['max_abs_difference']:.3g}")
+    return record
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=str(ROOT / "configs" / "pendulum.yaml"))
+    p.add_argument("--out", default=str(policies.DATA_DIR / "pendulum"),
+                   help="directory for policy.npz, training.json, evaluation.json")
+    p.add_argument("--timesteps", type=int, default=None, help="override ppo.num_timesteps")
+    p.add_argument("--evaluate-only", action="store_true")
+    args = p.parse_args(argv)
+    with open(args.config) as fh:
+        cfg = yaml.safe_load(fh)
+    if args.timesteps is not None:
+        cfg["ppo"]["num_timesteps"] = args.timesteps
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.evaluate_only:
+        print(f"PPO on {cfg['env']}: {cfg['ppo']}", flush=True)
+        _, params, _, seconds, history = train.train_ppo(cfg, progress=lambda s: print(s, flush=True))
+        print(f"trained in {seconds:.1f} s", flush=True)
+        settings = {"seed": cfg["seed"], "episode_length": cfg["episode_length"],
+                    "network": cfg["network"], "ppo": cfg["ppo"]}
+        train.export_policy(out / "policy.npz", params, cfg, extra={"training": settings})
+        with open(out / "training.json", "w") as fh:
+            json.dump({**settings, "train_seconds": round(seconds, 1), "history": history,
+                       "machine": f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
+                       "versions": {"jax": jax.__version__}}, fh, indent=1)
+    evaluate(out, cfg)
+
+
+if __name__ == "__main__":
+    main()
