@@ -36,6 +36,7 @@ class SolverOptions(NamedTuple):
     lagrangian_rounds: int = 10    # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
+    active_set_iterations: int = 12  # exact active-set steps after proximal gradient (target)
 
 
 def _vertex_choices(p: LeafProblem, wts: Weights):
@@ -269,7 +270,125 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
     x_new = _snap(p, wts, d)
     if output_bounded:
         x_new = _project_onto_bounds(p, x_new, opts.projection_cycles)
+    if not sparse and opts.active_set_iterations:  # convex target problems only
+        x_new = jnp.where(wts.quadratic > 0,
+                          active_set(p, wts, x_new, output_bounded, opts.active_set_iterations), x_new)
     return x_new
+
+
+def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded: bool,
+               iterations: int) -> jax.Array:
+    """Primal active-set method for the convex leaf problem (target mode, no L0), warm
+    started from ``x_start`` (m,) -> (m,).
+
+    The working set pins coordinates at a box bound or at x (d = 0) and holds output
+    bounds with equality; every other coordinate keeps the sign of d, so the L1 term is
+    linear and each step solves the KKT system of an equality-constrained quadratic
+    exactly. A step that would leave the box, cross zero or break an output bound stops
+    there and adds that constraint; at a working-set optimum the constraint whose
+    multiplier has the wrong sign is released. It ends at the exact optimum when the
+    working set is right, within ``iterations`` steps.
+    """
+    m, n = p.x.shape[0], p.e0.shape[0]
+    w = wts.feature
+    d_lower, d_upper = p.lower - p.x, p.upper - p.x
+    weighted = p.coef * wts.output[:, None]                              # V C: (n, m)
+    hessian = 2 * wts.quadratic * (p.coef.T @ weighted) + 1e-9 * jnp.eye(m)
+    grad0 = 2 * wts.quadratic * (weighted.T @ p.e0)                      # grad of f at d = 0
+    e_tol = 1e-6 / jnp.sqrt(wts.output)
+    finite_lo, finite_hi = jnp.isfinite(p.e_lower), jnp.isfinite(p.e_upper)
+
+    d = jnp.clip(x_start - p.x, d_lower, d_upper)
+    eps = 1e-6 * jnp.maximum(d_upper - d_lower, wts.change_tol)
+    at_zero = (jnp.abs(d) <= eps) & (d_lower <= 0) & (d_upper >= 0)
+    pinned = at_zero | (d <= d_lower + eps) | (d >= d_upper - eps)
+    d = jnp.where(at_zero, 0.0, jnp.where(d <= d_lower + eps, d_lower, jnp.where(d >= d_upper - eps, d_upper, d)))
+    sign = jnp.sign(d)
+    e = p.e0 + p.coef @ d
+    if output_bounded:
+        upper_active = finite_hi & (e >= p.e_upper - e_tol)
+        lower_active = finite_lo & (e <= p.e_lower + e_tol) & ~upper_active
+    else:
+        upper_active = lower_active = jnp.zeros(n, bool)
+
+    def kkt(d, pinned, sign, upper_active, lower_active):
+        active = upper_active | lower_active
+        bound = jnp.where(upper_active, jnp.where(finite_hi, p.e_upper, 0.0),
+                          jnp.where(finite_lo, p.e_lower, 0.0))
+        top = jnp.where(pinned[:, None], jnp.concatenate([jnp.eye(m), jnp.zeros((m, n))], axis=1),
+                        jnp.concatenate([hessian, jnp.where(active[None, :], p.coef.T, 0.0)], axis=1))
+        bottom = jnp.where(active[:, None], jnp.concatenate([p.coef, jnp.zeros((n, n))], axis=1),
+                           jnp.concatenate([jnp.zeros((n, m)), jnp.eye(n)], axis=1))
+        rhs = jnp.concatenate([jnp.where(pinned, d, -w * sign - grad0),
+                               jnp.where(active, bound - p.e0, 0.0)])
+        solution = jnp.linalg.solve(jnp.concatenate([top, bottom], axis=0), rhs)
+        return solution[:m], solution[m:]
+
+    def body(_, state):
+        d, pinned, sign, upper_active, lower_active, done = state
+        target, mu = kkt(d, pinned, sign, upper_active, lower_active)
+        target = jnp.where(pinned, d, target)
+        step = target - d
+        # Ratio test: free coordinates stay in the box and on their side of zero.
+        low = jnp.where(sign > 0, jnp.maximum(d_lower, 0.0), d_lower)
+        high = jnp.where(sign < 0, jnp.minimum(d_upper, 0.0), d_upper)
+        limit = jnp.where(step < 0, low, high)
+        ratio = jnp.where(~pinned & (step != 0), (limit - d) / jnp.where(step != 0, step, 1.0), jnp.inf)
+        e_now = p.e0 + p.coef @ d
+        e_step = p.coef @ step
+        out_limit = jnp.where(e_step > 0, p.e_upper, p.e_lower)
+        inactive = ~(upper_active | lower_active)
+        out_ratio = jnp.where(inactive & (e_step != 0) & jnp.isfinite(out_limit),
+                              (out_limit - e_now) / jnp.where(e_step != 0, e_step, 1.0), jnp.inf)
+        ratio = jnp.maximum(ratio, 0.0)
+        out_ratio = jnp.maximum(out_ratio, 0.0) if output_bounded else jnp.full(n, jnp.inf)
+        alpha = jnp.minimum(1.0, jnp.minimum(jnp.min(ratio), jnp.min(out_ratio)))
+        blocked = alpha < 1.0
+        coord_blocks = jnp.min(ratio) <= jnp.min(out_ratio)
+        j_block, i_block = jnp.argmin(ratio), jnp.argmin(out_ratio)
+        d_next = jnp.where(pinned, d, d + alpha * step)
+        # Pin the blocking coordinate exactly at its limit.
+        pin_j = blocked & coord_blocks
+        d_next = jnp.where(pin_j & (jnp.arange(m) == j_block), limit, d_next)
+        pinned_next = pinned | (pin_j & (jnp.arange(m) == j_block))
+        act_i = blocked & ~coord_blocks & (jnp.arange(n) == i_block)
+        upper_next = upper_active | (act_i & (e_step > 0))
+        lower_next = lower_active | (act_i & (e_step <= 0))
+
+        # At a working-set optimum: release the constraint with the worst multiplier.
+        force = -(hessian @ d_next + grad0 + p.coef.T @ jnp.where(upper_active | lower_active, mu, 0.0))
+        at_zero = pinned & (d_next == 0) & (d_lower < 0) & (d_upper > 0)
+        up_cost = jnp.where(d_next >= 0, w, -w)                          # d/dt of w|d| moving up
+        down_cost = jnp.where(d_next <= 0, w, -w)
+        can_up, can_down = d_next < d_upper, d_next > d_lower
+        viol_up = jnp.where(pinned & can_up, force - up_cost, 0.0)      # > 0: moving up helps
+        viol_down = jnp.where(pinned & can_down, -force - down_cost, 0.0)
+        viol_coord = jnp.maximum(viol_up, viol_down)
+        viol_out = jnp.where(upper_active, -mu, jnp.where(lower_active, mu, 0.0))
+        worst_coord, worst_out = jnp.max(viol_coord), jnp.max(viol_out)
+        tol = 1e-7 * (1 + jnp.max(w))
+        release = ~blocked & (jnp.maximum(worst_coord, worst_out) > tol)
+        free_j = release & (worst_coord >= worst_out) & (jnp.arange(m) == jnp.argmax(viol_coord))
+        new_sign = jnp.where(viol_up >= viol_down, 1.0, -1.0)
+        new_sign = jnp.where(at_zero, new_sign, jnp.where(d_next != 0, jnp.sign(d_next), new_sign))
+        sign_next = jnp.where(free_j, new_sign, jnp.where(pinned_next, sign, jnp.sign(jnp.where(d_next != 0, d_next, sign))))
+        pinned_next = pinned_next & ~free_j
+        drop_i = release & (worst_out > worst_coord) & (jnp.arange(n) == jnp.argmax(viol_out))
+        upper_next, lower_next = upper_next & ~drop_i, lower_next & ~drop_i
+        finished = done | (~blocked & ~release)
+        keep = lambda old, new: jnp.where(done, old, new)
+        return (keep(d, d_next), keep(pinned, pinned_next), keep(sign, sign_next),
+                keep(upper_active, upper_next), keep(lower_active, lower_next), finished)
+
+    state = (d, pinned, sign, upper_active, lower_active, jnp.zeros((), bool))
+    d, *_ = jax.lax.fori_loop(0, iterations, body, state)
+    x_new = _snap(p, wts, d)
+    start = jnp.clip(x_start, p.lower, p.upper)
+    e_new, e_start = p.e0 + p.coef @ (x_new - p.x), p.e0 + p.coef @ (start - p.x)
+    ok_new = output_bounds_met(p, wts, e_new) | (not output_bounded)
+    ok_start = output_bounds_met(p, wts, e_start) | (not output_bounded)
+    better = ok_new & (~ok_start | (objective(p, x_new, wts) <= objective(p, start, wts)))
+    return jnp.where(better, x_new, start)
 
 
 def _snap(p: LeafProblem, wts: Weights, d: jax.Array) -> jax.Array:
