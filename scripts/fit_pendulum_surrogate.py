@@ -19,13 +19,16 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lmtcfe_jax import LinearModelTreeRegressor, fit_surrogate, policies, views  # noqa: E402
+from lmtcfe_jax.fidelity import FidelityReport  # noqa: E402
 from lmtcfe_jax.policies.train import on_policy_sampler  # noqa: E402
+from lmtcfe_jax.sampling import label  # noqa: E402
 
 
 def fit_view(view_name: str, cfg: dict, out: Path) -> dict:
@@ -42,8 +45,23 @@ def fit_view(view_name: str, cfg: dict, out: Path) -> dict:
                                  holdout=int(s["holdout"]), estimator=estimator,
                                  output_names=["torque"])
     seconds = time.perf_counter() - t0
+    # Off-policy: uniform states in the tree's data box (counterfactuals leave the policy's
+    # states). In the xy view the uniform box holds points off the unit circle (cos² + sin²
+    # != 1) that no real state maps to, so draw θ uniform there and take the box in θ̇.
+    lo, hi = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+    rng = np.random.default_rng(int(s["seed"]))
+    if view_name == "xy":
+        th = rng.uniform(-np.pi, np.pi, int(s["holdout"]))
+        X_u = np.stack([np.cos(th), np.sin(th), rng.uniform(lo[2], hi[2], len(th))], -1)
+        X_u = np.clip(X_u, lo, hi).astype(np.float32)
+    else:
+        X_u = rng.uniform(lo, hi, (int(s["holdout"]), len(lo))).astype(np.float32)
+    uniform = FidelityReport.compute(tree, X_u, label(black_box, X_u), report.leaf_counts,
+                                     num_train=report.num_train, output_names=["torque"])
     metadata = {
-        "fidelity": report.to_dict(), "feature_names": list(view.feature_names),
+        "fidelity": report.to_dict(),
+        "fidelity_uniform": {**uniform.to_dict(), "states": "uniform in the data box "
+                             "(xy: θ uniform on the circle, θ̇ uniform in the box)"}, "feature_names": list(view.feature_names),
         "feature_units": list(view.feature_units), "output_names": ["torque"],
         "output_units": ["N·m"], "view": view_name, "env": cfg["env"],
         "black_box": f"policies.load('{cfg['env']}') ∘ views.get('{cfg['env']}', '{view_name}').to_observation",
@@ -52,7 +70,9 @@ def fit_view(view_name: str, cfg: dict, out: Path) -> dict:
     }
     tree.save(out / f"surrogate_{view_name}.npz", metadata=metadata)
     text = (f"surrogate of the {cfg['env']} policy in view {view_name!r} "
-            f"({', '.join(view.feature_names)}), fitted in {seconds:.1f} s\n{report}\n")
+            f"({', '.join(view.feature_names)}), fitted in {seconds:.1f} s\n"
+            f"on-policy held-out states:\n{report}\n"
+            f"off-policy, uniform states in the data box:\n{uniform}\n")
     (out / f"surrogate_{view_name}.txt").write_text(text)
     print(text, flush=True)
     return metadata
