@@ -32,11 +32,12 @@ class SolverOptions(NamedTuple):
 
     max_enumeration_dim: int = 6   # enumerate 3^m vertices up to this m
     search_sweeps: int = 4         # coordinate sweeps of vertex_search
-    iterations: int = 300          # proximal-gradient steps (per multiplier round with output bounds)
-    lagrangian_rounds: int = 10    # augmented-Lagrangian multiplier updates (output bounds)
+    iterations: int = 50           # proximal-gradient steps (per multiplier round with output bounds)
+    lagrangian_rounds: int = 3     # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
-    active_set_iterations: int = 12  # exact active-set steps after proximal gradient (target)
+    active_set_iterations: int = 16  # exact active-set steps after proximal gradient (target)
+    max_subset_dim: int = 4        # target mode with L0: enumerate supports up to this m
 
 
 def _vertex_choices(p: LeafProblem, wts: Weights):
@@ -184,7 +185,7 @@ def subset_enumeration(p: LeafProblem, wts: Weights, solve) -> jax.Array:
         q = p._replace(lower=jnp.where(free, p.lower, p.x), upper=jnp.where(free, p.upper, p.x))
         x_new = solve(q)
         possible = jnp.all(free | held_ok)
-        return x_new, jnp.where(possible, objective(p, x_new, wts), jnp.inf)
+        return x_new, jnp.where(possible, _penalised(p, wts, x_new), jnp.inf)
 
     x_all, j_all = jax.vmap(restricted)(masks)
     return x_all[jnp.argmin(j_all)]
@@ -442,6 +443,11 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
         exact = lambda q: single_output_target(q, wts)
         return subset_enumeration(p, wts, exact) if sparse and m <= opts.max_enumeration_dim else (
             exact(p) if not sparse else proximal_gradient(p, wts, curvature, exact(p), opts, False, True))
+    elif sparse and m <= opts.max_subset_dim:
+        # Exact L0: the convex problem (proximal gradient + active set) per support.
+        convex = lambda q: proximal_gradient(q, wts, curvature, jnp.clip(q.x, q.lower, q.upper),
+                                             opts, output_bounded, False)
+        return subset_enumeration(p, wts, convex)
     elif sparse:
         # L0 makes the problem nonconvex: descend from the state and from the L1 optimum.
         starts = (nearest, proximal_gradient(p, wts, curvature, nearest, opts, output_bounded, False))

@@ -277,19 +277,6 @@ def _case(name):
     return Case(name)
 
 
-# Target mode with output bounds: the augmented-Lagrangian proximal gradient misses the
-# optimum of leaves whose optimum sits on an output bound on 3-6% of states (known
-# shortfall, see the README). Run, reported as xfail, so a fix shows up as XPASS.
-OUTPUT_BOUND_SHORTFALL = {"target-output-bounds", "target-output-bounds-sparse"}
-
-
-def _known_shortfall(request, name):
-    if name in OUTPUT_BOUND_SHORTFALL:
-        request.applymarker(pytest.mark.xfail(
-            reason="target mode with output bounds is not yet exact (AL proximal gradient)",
-            strict=False))
-
-
 @pytest.fixture(params=list(CONFIGS), scope="module")
 def case(request):
     return _case(request.param)
@@ -315,8 +302,7 @@ def _fmt(case, b, got, want, leaf=None):
                                             f"reference best leaf {int(np.argmin(case.J_leaf[b]))}"))
 
 
-def test_exact_optimum(case, request):
-    _known_shortfall(request, case.name)
+def test_exact_optimum(case):
     lm, exp = case.exp3
     e = _np(exp)
     J0 = e["objective"][:, 0]
@@ -360,8 +346,7 @@ def test_never_below_optimum_and_objective_consistent(case):
         list(zip(b_idx[below], J_re[below], J_leaf_opt[below], leaf[below]))[:10])
 
 
-def test_not_worse_than_paper(case, request):
-    _known_shortfall(request, case.name)
+def test_not_worse_than_paper(case):
     _, exp = case.exp3
     e = _np(exp)
     x_cf = e["x_cf"][:, 0].astype(np.float64)
@@ -377,8 +362,7 @@ def test_not_worse_than_paper(case, request):
             _fmt(case, b, J[b], paper[b], leaf[b]) for b in np.flatnonzero(worse)[:10])
 
 
-def test_top3_distinct_ranked_and_optimal(case, request):
-    _known_shortfall(request, case.name)
+def test_top3_distinct_ranked_and_optimal(case):
     _, exp = case.exp3
     e = _np(exp)
     valid = e["leaf"] >= 0
@@ -460,8 +444,7 @@ def _box_order(case):
 @pytest.mark.parametrize("name,ordering", [
     ("contrast-sparse", "tree"), ("contrast-immutable", "box"), ("target-sparse", "box"),
     ("target-output-bounds", "tree")])
-def test_candidates_k(name, ordering, request):
-    _known_shortfall(request, name)
+def test_candidates_k(name, ordering):
     K = 4
     case = _case(name)
     _, exp = case.explain(num_explanations=1, candidates=K, ordering=ordering)
