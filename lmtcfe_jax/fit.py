@@ -24,6 +24,7 @@ import numbers
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
@@ -36,8 +37,8 @@ except ImportError:  # scikit-learn 1.5
     def _validate_data(estimator, *args, **kwargs):
         return estimator._validate_data(*args, **kwargs)
 
-_MIN_BUCKET = 256
-_UNROLL_MAX_P = 12  # beyond this many linear features, use the library solve (compile time)
+_BATCH = 8  # leaves whose children one compiled call computes
+_CHUNK = 1024  # rows per histogram step (cache-sized)
 
 
 class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
@@ -289,74 +290,90 @@ def _moments(z, y):
     return jnp.concatenate(parts, axis=1)
 
 
-def _histogram(z, y, bins, num_bins):
-    """Moments per bin of each split feature. z: (S, p) with zero rows for padding,
-    y: (S, n), bins: (S, ms) -> (ms, num_bins, K)."""
-    F = _moments(z, y)
-    return jnp.stack([jax.ops.segment_sum(F, bins[:, j], num_segments=num_bins)
-                      for j in range(bins.shape[1])])
+def _ridge_objective(rows, p, n, ridge):
+    """Ridge objectives from moments: rows[k] is moment k (``_moment_layout`` order) of a
+    batch, shape (Bt,). Returns J = min_w sum (y - zᵀw)² + wᵀRw summed over outputs, and the
+    sample count, each (Bt,).
 
-
-def _cholesky_solve(A, b):
-    """Solve A x = b for SPD A: (..., p, p), b: (..., p, n) -> (..., p, n). Unrolled over
-    p as elementwise arithmetic on the batch, which XLA on CPU runs far faster than batched
-    tiny factorisations."""
-    p = A.shape[-1]
-    if p > _UNROLL_MAX_P:
-        return jnp.linalg.solve(A, b)
-    L = [[None] * p for _ in range(p)]
+    J = sum y² - sum_k b_kᵀ (A + R)⁻¹ b_k is the trace of the Schur complement of A + R in
+    the moment matrix of [z, y]: symmetric Gaussian elimination of the p columns of z
+    (intercept first), unrolled into elementwise arithmetic on the batch (XLA on CPU runs
+    that far faster than batched tiny factorisations). R = ``ridge`` on the coefficients
+    and a 1e-9 · count jitter on the intercept; a pivot that has lost all but 1e-10 of its
+    diagonal (a feature constant or collinear in the node) is skipped, i.e. that direction
+    gets no coefficient."""
+    zz, zy, yy = _moment_layout(p, n)
+    order = [p - 1] + list(range(p - 1))  # intercept first: the rest become centred
+    count = rows[zz[p - 1, p - 1]]
+    A = [[rows[zz[i, j]] for j in order] for i in order]
+    b = [[rows[zy[i, k]] for k in range(n)] for i in order]
+    A[0][0] = A[0][0] + 1e-9 * jnp.maximum(count, 1.0)
+    for i in range(1, p):
+        A[i][i] = A[i][i] + ridge
+    J = sum(rows[yy[k]] for k in range(n))
+    diag = [A[i][i] for i in range(p)]
     for j in range(p):
-        s = A[..., j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(A[..., 0, 0]))
-        L[j][j] = jnp.sqrt(jnp.maximum(s, 1e-300))
-        for i in range(j + 1, p):
-            s = A[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(s))
-            L[i][j] = s / L[j][j]
-    u = []
-    for i in range(p):
-        s = b[..., i, :] - sum((L[i][k][..., None] * u[k] for k in range(i)), jnp.zeros_like(b[..., 0, :]))
-        u.append(s / L[i][i][..., None])
-    x = [None] * p
-    for i in reversed(range(p)):
-        s = u[i] - sum((L[k][i][..., None] * x[k] for k in range(i + 1, p)), jnp.zeros_like(u[i]))
-        x[i] = s / L[i][i][..., None]
-    return jnp.stack(x, axis=-2)
+        piv = A[j][j]
+        ok = piv > 1e-10 * diag[j]
+        inv = jnp.where(ok, 1.0 / jnp.where(ok, piv, 1.0), 0.0)
+        J = J - inv * sum(b[j][k] * b[j][k] for k in range(n))
+        for r in range(j + 1, p):
+            f = A[j][r] * inv
+            for c in range(r, p):
+                A[r][c] = A[r][c] - f * A[j][c]
+            for k in range(n):
+                b[r][k] = b[r][k] - f * b[j][k]
+    return J, count
 
 
-def _fit_error(M, p, n, ridge):
-    """Ridge fits from moments M: (..., K) -> (SSE - sum y², count), each (...,).
+def _histogram(Z, Ys, bins, idx, seg, num_chunks, *, slots, num_bins, chunk):
+    """Moments per bin of each split feature for ``slots`` disjoint row sets at once.
 
-    With w = (A + R)^-1 b, the squared error is yy - 2 w·b + wᵀA w = yy - w·b - wᵀR w.
-    R = ridge on the coefficients, a tiny jitter on the intercept so empty sides stay
-    solvable (they are masked out anyway)."""
-    zz, zy, _ = _moment_layout(p, n)
-    A = M[..., zz]
-    b = M[..., zy]
-    count = A[..., p - 1, p - 1]
-    scale = jnp.maximum(count, 1.0)
-    reg = jnp.where(jnp.asarray(np.arange(p) == p - 1), 1e-9 * scale[..., None], ridge)  # (..., p)
-    w = _cholesky_solve(A + reg[..., None] * jnp.eye(p), b)
-    penalty = jnp.sum(reg[..., :p - 1, None] * w[..., :p - 1, :] ** 2, axis=(-2, -1))
-    return -jnp.sum(w * b, axis=(-2, -1)) - penalty, count
+    Z: (N, p) with the intercept column, Ys: (N, n), bins: (N, ms); idx, seg: (R,) row
+    numbers and their slot (``slots`` = padding, dropped), read in ``num_chunks`` chunks of
+    ``chunk`` rows (a dynamic count: one program for every batch size). Returns
+    (slots, K, num_bins, ms) float64."""
+    ms = bins.shape[1]
+    K = _moments(Z[:1], Ys[:1]).shape[1]
+
+    def body(i, acc):
+        r = lax.dynamic_slice(idx, (i * chunk,), (chunk,))
+        s = lax.dynamic_slice(seg, (i * chunk,), (chunk,))
+        # Materialised once: fused into each feature's scatter it would be recomputed.
+        F = lax.optimization_barrier(_moments(Z[r], Ys[r]))
+        b = bins[r] + (s * num_bins)[:, None]
+        for j in range(ms):
+            acc = acc.at[j, b[:, j]].add(F)
+        return acc
+
+    acc = jnp.zeros((ms, (slots + 1) * num_bins, K), Z.dtype)
+    acc = lax.fori_loop(0, num_chunks, body, acc)
+    acc = acc.reshape(ms, slots + 1, num_bins, K)[:, :slots]
+    return jnp.transpose(acc, (1, 3, 2, 0))
 
 
 def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
-    """Best split of each node. H: (C, ms, B, K) bin moments; group_mask: (G, ms).
+    """Best split of each node. H: (C, K, B, ms) bin moments; group_mask: (G, ms).
 
-    Returns gain (C,), split feature position (C,), threshold bin (C,), node SSE (C,),
-    node moments (C, K)."""
-    _, _, yy = _moment_layout(p, n)
-    total = H[:, 0].sum(axis=1)  # (C, K), equal for every feature
-    left = jnp.cumsum(H, axis=2)[:, :, :-1]  # (C, ms, T, K): bins 0..t go left
-    right = total[:, None, None, :] - left
-    q_left, c_left = _fit_error(left, p, n, ridge)
-    q_right, c_right = _fit_error(right, p, n, ridge)
-    q_node, _ = _fit_error(total, p, n, ridge)
-    sse = jnp.maximum(jnp.sum(total[:, yy], axis=-1) + q_node, 0.0)
-    gain = q_node[:, None, None] - q_left - q_right
+    Returns gain (C,), split feature position (C,), threshold bin (C,), node objective
+    (C,), node moments (C, K)."""
+    B = H.shape[2]
+
+    def objectives(h):  # (K, B, ms) -> objectives and counts of left, right, node
+        cum = lax.associative_scan(jnp.add, h, axis=1)  # bins 0..t go left; t = B-1: all
+        M = lax.optimization_barrier(jnp.concatenate([cum, cum[:, -1:] - cum[:, :-1]], axis=1))
+        return _ridge_objective([M[k] for k in range(M.shape[0])], p, n, ridge)
+
+    J, count = lax.map(objectives, H)  # (C, 2B - 1, ms), the right sides last
+    q_left, q_right, q_node = J[:, :B - 1], J[:, B:], J[:, B - 1, 0]
+    c_left, c_right = count[:, :B - 1], count[:, B:]
+    total = H[:, :, :, 0].sum(axis=2)  # (C, K), equal for every feature
+    sse = jnp.maximum(q_node, 0.0)
+    gain = q_node[:, None, None] - q_left - q_right  # (C, T, ms)
     valid = (c_left >= min_leaf) & (c_right >= min_leaf)
     gain = jnp.where(valid, gain, -jnp.inf)
-    feat_bin = jnp.argmax(gain, axis=2)  # (C, ms)
-    feat_gain = jnp.max(gain, axis=2)
+    feat_bin = jnp.argmax(gain, axis=1)  # (C, ms)
+    feat_gain = jnp.max(gain, axis=1)
     group_gain = jnp.max(jnp.where(group_mask[None], feat_gain[:, None, :], -jnp.inf), axis=2)
     qualifies = group_gain >= jnp.maximum(fraction * sse, 1e-300)[:, None]  # (C, G)
     chosen = jnp.where(qualifies.any(axis=1), jnp.argmax(qualifies, axis=1),
@@ -369,34 +386,35 @@ def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
     return best_gain, feature, best_bin, sse, total
 
 
-_histogram_jit = jax.jit(_histogram, static_argnames="num_bins")
+@functools.partial(jax.jit, static_argnames=("p", "n", "slots", "num_bins", "chunk"))
+def _expand(Z, Ys, bins, idx, seg, num_chunks, parent, has_parent, small_is_left, group_mask,
+            ridge, min_leaf, fraction, *, p, n, slots, num_bins, chunk):
+    """Children of ``slots`` splits at once: bin moments of each split's smaller child (rows
+    ``idx`` by slot ``seg``), the larger child's as the parent's (slots, K, B, ms) minus
+    those (zero where ``has_parent`` is false: the root is a "left child" of nothing), and
+    the best split of every child. One compiled program per data size and shape.
 
-
-@functools.partial(jax.jit, static_argnames=("p", "n", "ridge", "min_leaf", "fraction"))
-def _child_splits(small, parent, small_is_left, group_mask, *, p, n, ridge, min_leaf, fraction):
-    """Moments and best splits of both children of a split from the smaller child's bin
-    moments (ms, B, K): the larger child's are the parent's minus the smaller's. Separate
-    from the (padded, per-size) histogram so that this program compiles once per fit.
-
-    Returns the left and right bin moments and a (2, 4 + K) float64 summary per child:
-    gain, split feature position, threshold bin, node SSE, node moments (one transfer)."""
-    large = parent - small
-    H_left = jnp.where(small_is_left, small, large)
-    H_right = jnp.where(small_is_left, large, small)
-    gain, feature, tbin, sse, total = _best_splits(
-        jnp.stack([H_left, H_right]), group_mask, p, n, ridge, min_leaf, fraction)
+    Returns the children's bin moments (2 slots, K, B, ms), left and right child of slot i
+    at 2i and 2i + 1, and a (2 slots, 4 + K) float64 summary per child: gain, split feature
+    position, threshold bin, node objective, node moments (one transfer)."""
+    small = _histogram(Z, Ys, bins, idx, seg, num_chunks, slots=slots, num_bins=num_bins,
+                       chunk=chunk)
+    large = jnp.where(has_parent[:, None, None, None], parent - small, 0.0)
+    is_left = small_is_left[:, None, None, None]
+    H = jnp.stack([jnp.where(is_left, small, large), jnp.where(is_left, large, small)], axis=1)
+    H = H.reshape(2 * slots, *H.shape[2:])
+    gain, feature, tbin, sse, total = _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction)
     summary = jnp.concatenate([jnp.stack([gain, feature.astype(gain.dtype),
                                           tbin.astype(gain.dtype), sse], axis=1), total], axis=1)
-    return H_left, H_right, summary
+    return H, summary
 
 
-def _padded(rows, *arrays):
-    size = max(_MIN_BUCKET, 1 << int(np.ceil(np.log2(max(len(rows), 1)))))
-    out = []
-    for a in arrays:
-        buf = np.zeros((size,) + a.shape[1:], a.dtype)
-        buf[:len(rows)] = a[rows]
-        out.append(buf)
+def _bucket(size):
+    """The padded size for ``size`` rows: 4096 · 1.5^k or 4096 · 2^k, so that data of
+    nearby sizes (refits on growing data) share compiled programs."""
+    out = 4096
+    while out < size:
+        out = out * 3 // 2 if (out & (out - 1)) == 0 else out * 4 // 3
     return out
 
 
@@ -404,51 +422,97 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
           group_gain_fraction):
     """Host loop of best-first growth. Z: (N, p), Ys: (N, n), bins: (N, ms), cuts: (ms, T).
 
+    Growth pops the leaf of largest gain, exactly as one split per step would; but when the
+    popped leaf's children are not known yet, the children of up to ``_BATCH`` of the best
+    open leaves (within the leaf budget) are computed in one call. Children of leaves that
+    are never split are dropped.
+
     Returns per node: children_left, children_right, split feature position and bin (-1 at
     leaves), moments (nodes, K), sample counts, depths."""
     num, p = Z.shape
     n = Ys.shape[1]
     num_bins = cuts.shape[1] + 1
-    static = dict(p=p, n=n, ridge=ridge, min_leaf=min_samples_leaf, fraction=group_gain_fraction)
+    K = p * (p + 1) // 2 + p * n + n
+    ms = bins.shape[1]
+    size = _bucket(num)
+    slots, chunk = _BATCH, _CHUNK
     left, right, feature, tbin, moments, counts, depths = [], [], [], [], [], [], []
-    hist, samples, best, heap = {}, {}, {}, []
-
-    def add_node(H, summary, rows, depth):
-        node = len(left)
-        gain, f, t = summary[0], int(summary[1]), int(summary[2])
-        left.append(-1), right.append(-1), feature.append(-1), tbin.append(-1)
-        moments.append(summary[4:]), counts.append(len(rows)), depths.append(depth)
-        if (np.isfinite(gain) and gain > tolerance and len(rows) >= 2 * min_samples_leaf
-                and (max_depth is None or depth < max_depth)):
-            hist[node], samples[node], best[node] = H, rows, (f, t)
-            heapq.heappush(heap, (-float(gain), node))
+    hist, samples, best, expanded, heap = {}, {}, {}, {}, []
+    idx = np.zeros(size, np.int32)
+    seg = np.full(size, slots, np.int32)
 
     with jax.enable_x64(True):
-        group_mask = jnp.asarray(group_mask)
+        pad = lambda a: np.concatenate([a, np.zeros((size - num,) + a.shape[1:], a.dtype)])
+        data = [jnp.asarray(pad(Z)), jnp.asarray(pad(Ys)), jnp.asarray(pad(bins))]
+        args = (jnp.asarray(group_mask), jnp.float64(ridge), jnp.float64(min_samples_leaf),
+                jnp.float64(group_gain_fraction))
+        static = dict(p=p, n=n, slots=slots, num_bins=num_bins, chunk=chunk)
+        zero = np.zeros((K, num_bins, ms))
+
+        def run(small_rows, parents, small_is_left):
+            """Children of len(small_rows) <= slots splits -> (2 slots, K, B, ms), summary."""
+            at = 0
+            for i, rows in enumerate(small_rows):
+                idx[at:at + len(rows)], seg[at:at + len(rows)] = rows, i
+                at += len(rows)
+            end = -(-at // chunk) * chunk
+            seg[at:end] = slots
+            parent = np.stack([parents[i] if i < len(parents) else zero for i in range(slots)])
+            flags = np.arange(slots) < len(parents)
+            sil = np.zeros(slots, bool)
+            sil[:len(small_is_left)] = small_is_left
+            H, summary = _expand(*data, idx, seg, np.int32(end // chunk), parent, flags, sil,
+                                 *args, **static)
+            H, summary = np.asarray(H), np.asarray(summary)  # waits: idx, seg may be aliased
+            seg[:end] = slots
+            return H, summary
+
+        def expand(nodes):
+            small_rows, parents, sils, parts = [], [], [], []
+            for node in nodes:
+                f, t = best[node]
+                rows = samples[node]
+                goes_left = bins[rows, f] <= t
+                rows_left, rows_right = rows[goes_left], rows[~goes_left]
+                small_is_left = len(rows_left) <= len(rows_right)
+                small_rows.append(rows_left if small_is_left else rows_right)
+                parents.append(hist.pop(node))
+                sils.append(small_is_left)
+                parts.append((rows_left, rows_right))
+            H, summary = run(small_rows, parents, sils)
+            for i, node in enumerate(nodes):
+                expanded[node] = [(H[2 * i + side], summary[2 * i + side], parts[i][side])
+                                  for side in (0, 1)]
+
+        def add_node(H, summary, rows, depth):
+            node = len(left)
+            gain, f, t = summary[0], int(summary[1]), int(summary[2])
+            left.append(-1), right.append(-1), feature.append(-1), tbin.append(-1)
+            moments.append(summary[4:]), counts.append(len(rows)), depths.append(depth)
+            if (np.isfinite(gain) and gain > tolerance and len(rows) >= 2 * min_samples_leaf
+                    and (max_depth is None or depth < max_depth)):
+                hist[node], samples[node], best[node] = H, rows, (f, t)
+                heapq.heappush(heap, (-float(gain), node))
+
         rows = np.arange(num)
-        H = _histogram_jit(*_padded(rows, Z, Ys, bins), num_bins=num_bins)
-        # The root as the "left child" of itself (the right one is empty): one program.
-        H, _, summary = _child_splits(H, H, True, group_mask, **static)
-        summary = np.asarray(summary)
+        H, summary = run([rows], [], [True])  # the root: the "left child" of nothing
         tolerance = 1e-12 * max(float(summary[0, 3]), 1e-300)
-        add_node(H, summary[0], rows, 0)
+        add_node(H[0], summary[0], rows, 0)
         leaves = 1
         while heap and leaves < max_leaves:
-            _, node = heapq.heappop(heap)
+            node = heap[0][1]
+            if node not in expanded:
+                # The open leaves that could still be split within the budget, best first.
+                ahead = [nd for _, nd in sorted(heap)[:max_leaves - leaves] if nd not in expanded]
+                expand(ahead[:slots])
+            heapq.heappop(heap)
+            (H_left, s_left, rows_left), (H_right, s_right, rows_right) = expanded.pop(node)
             f, t = best.pop(node)
-            rows = samples.pop(node)
-            goes_left = bins[rows, f] <= t
-            rows_left, rows_right = rows[goes_left], rows[~goes_left]
-            small_is_left = len(rows_left) <= len(rows_right)
-            small = rows_left if small_is_left else rows_right
-            small = _histogram_jit(*_padded(small, Z, Ys, bins), num_bins=num_bins)
-            H_left, H_right, summary = _child_splits(small, hist.pop(node), small_is_left,
-                                                     group_mask, **static)
-            summary = np.asarray(summary)
+            samples.pop(node)
             left[node], right[node] = len(left), len(left) + 1
             feature[node], tbin[node] = f, t
-            add_node(H_left, summary[0], rows_left, depths[node] + 1)
-            add_node(H_right, summary[1], rows_right, depths[node] + 1)
+            add_node(H_left, s_left, rows_left, depths[node] + 1)
+            add_node(H_right, s_right, rows_right, depths[node] + 1)
             leaves += 1
     return (np.asarray(left), np.asarray(right), np.asarray(feature), np.asarray(tbin),
             np.stack(moments), np.asarray(counts), np.asarray(depths))
