@@ -5,8 +5,11 @@ Data (until the pendulum and docking policy data exist): smooth synthetic multi-
 functions, 100,000 training and 20,000 held-out samples, uniform on [-1, 1]^m:
   "3x1": 3 inputs, 1 output;  "8x5": 8 inputs, 5 outputs.
 linear-tree grows depth-first to max_depth, so it is fitted first and ours is then given
-max_leaves equal to its leaf count. Our wall time excludes compilation (a first fit on the
-same data compiles; the reported fit is the second); the compile time is reported apart.
+max_leaves equal to its leaf count (for 8x5, linear-tree's max_depth=9 did not finish in
+758 s, so it runs at max_depth=8: 256 leaves; ours is also reported at 312 leaves). Our
+wall time excludes compilation: a first fit on the same data compiles, the reported wall
+time is the minimum over --repeats further fits (the 2 cores are shared: the load average
+is recorded), and compile_s = first fit - that minimum.
 
   python benchmarks/fit_lmt.py                    # everything, linear-tree included
   python benchmarks/fit_lmt.py --skip-linear-tree # reuse linear-tree figures from the JSON
@@ -18,6 +21,7 @@ import json
 import os
 import time
 
+import jax
 import numpy as np
 from sklearn.metrics import r2_score
 
@@ -51,20 +55,27 @@ def fit_linear_tree(X, Y, Xt, Yt, max_depth, min_samples_leaf):
     wall = time.perf_counter() - t
     pred = model.predict(Xt).reshape(len(Xt), -1)
     return {"wall_s": wall, "leaves": len(model._leaves), "r2": r2_score(Yt, pred),
+            "load_avg_1min_at_end": os.getloadavg()[0],
             "settings": {"base_estimator": "LinearRegression()", "max_depth": max_depth,
                          "min_samples_leaf": min_samples_leaf, "max_bins": model.max_bins}}
 
 
-def fit_ours(X, Y, Xt, Yt, leaves, **params):
+def fit_ours(X, Y, Xt, Yt, leaves, repeats, **params):
     model = LinearModelTreeRegressor(max_leaves=leaves, **params)
+    jax.clear_caches()  # so that the first fit compiles, as in a fresh process
     t = time.perf_counter()
     model.fit(X, Y)  # compiles
     first = time.perf_counter() - t
-    t = time.perf_counter()
-    model.fit(X, Y)
-    wall = time.perf_counter() - t
-    return {"wall_s": wall, "compile_s": max(first - wall, 0.0), "leaves": model.n_leaves_,
-            "depth": model.depth_, "r2": r2_score(Yt, model.predict(Xt)),
+    load = os.getloadavg()[0]
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        model.fit(X, Y)
+        walls.append(time.perf_counter() - t)
+    wall = min(walls)
+    return {"wall_s": wall, "wall_s_all": walls, "compile_s": max(first - wall, 0.0),
+            "leaves": model.n_leaves_, "depth": model.depth_, "r2": r2_score(Yt, model.predict(Xt)),
+            "load_avg_1min": [load, os.getloadavg()[0]],
             "settings": {"max_leaves": leaves, **model.get_params()}}
 
 
@@ -74,14 +85,16 @@ def main():
                         help="reuse the linear-tree figures recorded in " + RESULTS)
     parser.add_argument("--linear-tree-only", action="store_true",
                         help="measure linear-tree only and record it (it takes minutes)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed fits of ours (min reported)")
     args = parser.parse_args()
     previous = {}
     if args.skip_linear_tree:
         with open(RESULTS) as fh:
             previous = json.load(fh)
     cases = {"3x1": dict(max_depth=8, min_samples_leaf=20),
-             "8x5": dict(max_depth=9, min_samples_leaf=20)}
-    result = {"train_samples": NUM_TRAIN, "test_samples": NUM_TEST, "cases": {}}
+             "8x5": dict(max_depth=8, min_samples_leaf=20)}
+    result = {"train_samples": NUM_TRAIN, "test_samples": NUM_TEST, "cpus": os.cpu_count(),
+              "cases": {}}
     for name, lt_settings in cases.items():
         X, Y = synthetic(name, NUM_TRAIN, 0)
         Xt, Yt = synthetic(name, NUM_TEST, 1)
@@ -95,11 +108,13 @@ def main():
             continue
         case = {"inputs": X.shape[1], "outputs": Y.shape[1], "linear_tree": lt}
         if "leaves" in lt:  # else linear-tree was stopped unfinished: wall_s is a lower bound
-            ours = fit_ours(X, Y, Xt, Yt, lt["leaves"], min_samples_leaf=20, n_thresholds=64)
+            ours = fit_ours(X, Y, Xt, Yt, lt["leaves"], args.repeats, min_samples_leaf=20,
+                            n_thresholds=64)
             case.update(ours=ours, speedup=lt["wall_s"] / ours["wall_s"],
                         r2_difference=ours["r2"] - lt["r2"])
         if name == "8x5":
-            case["ours_312_leaves"] = fit_ours(X, Y, Xt, Yt, 312, min_samples_leaf=20, n_thresholds=64)
+            case["ours_312_leaves"] = fit_ours(X, Y, Xt, Yt, 312, args.repeats, min_samples_leaf=20,
+                                               n_thresholds=64)
         result["cases"][name] = case
     with open(RESULTS, "w") as fh:
         json.dump(result, fh, indent=1, default=float)
