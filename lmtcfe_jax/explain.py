@@ -78,6 +78,7 @@ class Explanation:
 
 
 _MODES = ("contrast", "target")
+FEASIBILITY_TOLERANCE = 1e-4
 _ORDERINGS = ("tree", "box")
 
 
@@ -86,8 +87,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             num_explanations: int = 1, candidates: int | str = "all", ordering: str = "tree",
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
-            target_tolerance: float = 0.05, state_chunk: int = 64, leaf_chunk: int = 8,
-            solver: SolverOptions = SolverOptions()) -> Explanation:
+            feasibility=None, target_tolerance: float = 0.05, state_chunk: int = 64,
+            leaf_chunk: int = 8, solver: SolverOptions = SolverOptions()) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
     Minimises, over the candidate leaves and the points x' of each leaf's box,
@@ -119,6 +120,9 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
       immutable: feature indices or a (m,) bool mask of features that must not change.
       feature_scale, output_scale: (m,), (n,) default the tree's.
       alpha, beta, sparsity: the weights of the output term and of the L0 term.
+      feasibility: a projection onto physical constraints between features (e.g.
+        :class:`lmtcfe_jax.feasibility.UnitCircle`), applied at every solver step; a
+        counterfactual must satisfy it to 1e-4 (its ``residual``).
       target_tolerance: in output scales, for ``target_met``.
       state_chunk: states solved together (memory and straggler control).
       leaf_chunk: leaves solved per branch-and-bound step.
@@ -163,6 +167,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             raise ValueError(f"expected target of shape ({n},) or ({B}, {n}), got {target.shape}")
     elif target is not None:
         raise ValueError("target is only used in target mode; pass mode='target'")
+    if feasibility is not None and not (hasattr(feasibility, "project") and hasattr(feasibility, "residual")):
+        raise TypeError(f"expected feasibility to have project() and residual(), got {type(feasibility).__name__}")
     if black_box is not None and not callable(black_box):
         raise TypeError(f"expected black_box to be a callable (B, m) -> (B, n), got {type(black_box).__name__}")
 
@@ -180,18 +186,19 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     return _explain(tree, states, target, cons, f_scale, o_scale,
                     jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity),
                     black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
-                    sparse=sparsity > 0, num_explanations=int(num_explanations),
+                    sparse=sparsity > 0, feasibility=feasibility,
+                    num_explanations=int(num_explanations),
                     num_candidates=num_candidates, ordering=ordering,
                     target_tolerance=float(target_tolerance), state_chunk=state_chunk,
                     leaf_chunk=int(leaf_chunk), solver=solver)
 
 
 @functools.partial(jax.jit, static_argnames=(
-    "black_box", "contrast", "output_bounded", "sparse", "num_explanations", "num_candidates",
+    "black_box", "contrast", "output_bounded", "sparse", "feasibility", "num_explanations", "num_candidates",
     "ordering", "target_tolerance", "state_chunk", "leaf_chunk", "solver"))
 def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
-             black_box, contrast, output_bounded, sparse, num_explanations, num_candidates,
-             ordering, target_tolerance, state_chunk, leaf_chunk, solver) -> Explanation:
+             black_box, contrast, output_bounded, sparse, feasibility, num_explanations,
+             num_candidates, ordering, target_tolerance, state_chunk, leaf_chunk, solver) -> Explanation:
     B, m = states.shape
     wts = Weights(feature=1.0 / feature_scale, output=1.0 / output_scale ** 2,
                   change_tol=CHANGE_TOLERANCE * feature_scale, quadratic=quadratic,
@@ -214,7 +221,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     solve_chunk = functools.partial(
         _solve_chunk, tree, cons=cons, wts=wts, curvature=curvature,
         num_explanations=num_explanations, leaf_chunk=leaf_chunk, solver=solver,
-        contrast=contrast, output_bounded=output_bounded, sparse=sparse)
+        contrast=contrast, output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
     x_cf, leaf, obj, any_feasible = _map_chunks(solve_chunk, (x, r, cand, j_self), state_chunk)
 
     valid = jnp.isfinite(obj) & finite[:, None]
@@ -268,7 +275,7 @@ def _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
 
 
 def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanations,
-                 leaf_chunk, solver, contrast, output_bounded, sparse):
+                 leaf_chunk, solver, contrast, output_bounded, sparse, feasibility):
     """Branch and bound over the candidate leaves of S states at once. Each step solves,
     per state, the ``leaf_chunk`` unsolved leaves of smallest lower bound on J; a state
     stops when no unsolved leaf's bound beats its k-th best J (so the result equals
@@ -281,8 +288,9 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
     bound = jax.vmap(jax.vmap(lower_bound, (0, None)), (0, None))(problems(tree, cand, x, r, cons), wts)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
-    solve = jax.vmap(jax.vmap(solve_leaf, (0, None, 0, None, None, None, None)),
-                     (0, None, 0, None, None, None, None))
+    solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
+                                  output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
+    solve = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))
     rows = jnp.arange(S)[:, None]
 
     def cond(carry):
@@ -293,11 +301,16 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
         neg_bound, pos = jax.lax.top_k(-remaining, P)                 # (S, P)
         leaves = jnp.take_along_axis(cand, pos, axis=1)
         sub: LeafProblem = problems(tree, leaves, x, r, cons)
-        x_new = solve(sub, wts, curvature[leaves], solver, contrast, output_bounded, sparse)
+        x_new = solve(sub, wts, curvature[leaves])
+        if feasibility is not None:
+            ok_feasible = jnp.all(jnp.isfinite(x_new), axis=-1) & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
+            x_new = jnp.where(ok_feasible[..., None], x_new, sub.x)
         j = jax.vmap(jax.vmap(objective, (0, 0, None)), (0, 0, None))(sub, x_new, wts)
         e = sub.e0 + jnp.einsum("spnm,spm->spn", sub.coef, x_new - sub.x)
         met = jax.vmap(jax.vmap(output_bounds_met, (0, None, 0)), (0, None, 0))(sub, wts, e)
         ok = sub.feasible & jnp.isfinite(neg_bound) & met
+        if feasibility is not None:
+            ok = ok & ok_feasible
         if contrast:
             ok = ok & jnp.any(jnp.abs(x_new - x[:, None, :]) > wts.change_tol, axis=-1)
             ok = ok & (j < ceiling[:, None])

@@ -217,14 +217,16 @@ def leaf_curvature(coef: jax.Array, output_weight: jax.Array, iterations: int = 
 
 
 def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_start: jax.Array,
-                      opts: SolverOptions, output_bounded: bool, sparse: bool) -> jax.Array:
+                      opts: SolverOptions, output_bounded: bool, sparse: bool,
+                      feasibility=None) -> jax.Array:
     """Accelerated proximal gradient on d = x' - x from ``x_start`` (m,): (m,).
 
     The smooth part is q sum_i v_i e_i^2 plus, with output bounds, the augmented
     Lagrangian (rho/2) sum_i v_i [max(0, e_i - hi_i + mu_i/rho)^2 + ...]. The nonsmooth
     part (L1, box, and the L0 term when ``sparse``) has an exact separable prox.
     Momentum is used while J is convex (q > 0, L0 left out); otherwise plain proximal
-    gradient, a descent method.
+    gradient, a descent method. A ``feasibility`` projection is applied after every
+    step (then without momentum, and the exact finishing steps are skipped).
     """
     sparsity = wts.sparsity if sparse else 0.0
     d_lower, d_upper = p.lower - p.x, p.upper - p.x
@@ -233,7 +235,9 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
     step = 1.0 / lipschitz
     rounds = opts.lagrangian_rounds if output_bounded else 1
     per_round = opts.iterations
-    accelerate = (wts.quadratic > 0) & (not sparse)
+    accelerate = (wts.quadratic > 0) & (not sparse) & (feasibility is None)
+    project = ((lambda d: feasibility.project(p.x + d, p.lower, p.upper) - p.x)
+               if feasibility is not None else (lambda d: d))
 
     def grad(d, mu_lo, mu_hi):
         e = p.e0 + p.coef @ d
@@ -249,7 +253,7 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
 
         def body(k, state):
             d, y, t = state
-            d_new = _prox(y - step * grad(y, mu_lo, mu_hi), step, wts, sparsity, d_lower, d_upper)
+            d_new = project(_prox(y - step * grad(y, mu_lo, mu_hi), step, wts, sparsity, d_lower, d_upper))
             t_new = (1 + jnp.sqrt(1 + 4 * t * t)) / 2
             momentum = jnp.where(accelerate, (t - 1) / t_new, 0.0)
             # Adaptive restart (O'Donoghue & Candes) when the step goes uphill.
@@ -267,8 +271,10 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
 
     n = p.e0.shape[0]
     zeros = jnp.zeros((n,), p.e0.dtype)
-    (d, _, _), _ = jax.lax.scan(fista_round, (x_start - p.x, zeros, zeros), None, length=rounds)
+    (d, _, _), _ = jax.lax.scan(fista_round, (project(x_start - p.x), zeros, zeros), None, length=rounds)
     x_new = _snap(p, wts, d)
+    if feasibility is not None:
+        return feasibility.project(x_new, p.lower, p.upper)
     if output_bounded:
         x_new = _project_onto_bounds(p, x_new, opts.projection_cycles)
     if not sparse and opts.active_set_iterations:  # convex target problems only
@@ -426,8 +432,19 @@ def _project_onto_bounds(p: LeafProblem, x_new: jax.Array, cycles: int) -> jax.A
 
 
 def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverOptions,
-               contrast: bool, output_bounded: bool, sparse: bool) -> jax.Array:
-    """Best point found in one leaf: (m,). Dispatches on the static problem structure."""
+               contrast: bool, output_bounded: bool, sparse: bool, feasibility=None) -> jax.Array:
+    """Best point found in one leaf: (m,). Dispatches on the static problem structure.
+    With a ``feasibility`` projection: projected proximal gradient from the projections
+    of the unconstrained solution and of the state."""
+    if feasibility is not None:
+        free = solve_leaf(p, wts, curvature, opts, contrast, output_bounded, sparse)
+        starts = (free, jnp.clip(p.x, p.lower, p.upper))
+        candidates = [proximal_gradient(p, wts, curvature, s, opts, output_bounded, sparse, feasibility)
+                      for s in starts]
+        candidates += [feasibility.project(s, p.lower, p.upper) for s in starts]
+        scores = jnp.stack([jnp.where(jnp.all(jnp.isfinite(c)), _penalised(p, wts, jnp.nan_to_num(c)), jnp.inf)
+                            for c in candidates])
+        return jnp.stack(candidates)[jnp.argmin(scores)]
     m = p.x.shape[0]
     nearest = jnp.clip(p.x, p.lower, p.upper)
     if contrast:
