@@ -3,6 +3,10 @@
 ``load("pendulum")`` is the deterministic PPO policy of ``scripts/train_pendulum.py``:
 a jit-able function from observations (B, 3) = (cos θ, sin θ, θ̇) to torques (B, 1) in N·m
 (``2 · tanh(mean)``; the observation normaliser and the [−1, 1] scaling are inside).
+``load("docking")`` is the deterministic PPO policy of ``scripts/train_docking.py``: a
+jit-able function from the docking env's 8 observations (B, 8) = (x̃, ỹ, ψ̃, d_obs, ψ̃_obs,
+u, v, r) to the 5 thruster commands (B, 5) = (F_bow N, F_port N, α_port rad, F_stbd N,
+α_stbd rad), ``(14, 25, π/2, 25, π/2) · tanh(mean)``.
 ``load_surrogate("pendulum", view)`` is the linear model tree of
 ``scripts/fit_pendulum_surrogate.py`` in feature view ``view`` (see :mod:`lmtcfe_jax.views`)
 and its metadata (fidelity report, feature names, ...).
@@ -20,7 +24,7 @@ import jax
 from lmtcfe_jax.policies.io import PolicyFormatError, policy_from_file, read_policy, save_policy
 
 DATA_DIR = Path(__file__).resolve().parent
-_NAMES = ("pendulum",)
+_NAMES = ("pendulum", "docking")
 
 
 def _dir(name: str) -> Path:

@@ -4,7 +4,7 @@ File layout (``np.savez_compressed``, read with ``allow_pickle=False``):
 
 * ``description_json``: a JSON string ``{"format": "lmtcfe-policy", "format_version": 1,
   "env": ..., "hidden_layer_sizes": [...], "activation": "swish", "obs_size": ...,
-  "action_size": ..., "action_scale": ..., "distribution": "tanh_normal",
+  "action_size": ..., "action_scale": ... (a number, or one per action), "distribution": "tanh_normal",
   "normalizer": true|false, ...}`` (extra keys such as training settings are kept);
 * ``params/hidden_<i>/kernel`` (in, out) and ``params/hidden_<i>/bias`` (out,) for every
   layer, the last being the ``2 * action_size`` output layer;
@@ -106,23 +106,38 @@ def _check(path, desc, arrays) -> None:
             raise PolicyFormatError(f"{path}: array {name} is {a.dtype}{a.shape}, expected float{shape}")
         if not np.all(np.isfinite(a)):
             raise PolicyFormatError(f"{path}: array {name} has NaN or inf")
+    scale = desc["action_scale"]
+    if isinstance(scale, list):
+        if len(scale) != int(desc["action_size"]):
+            raise PolicyFormatError(f"{path}: {len(scale)} action scales for {desc['action_size']} actions")
+    elif isinstance(scale, bool) or not isinstance(scale, (int, float)):
+        raise PolicyFormatError(f"{path}: action_scale must be a number or a list of numbers")
+    values = scale if isinstance(scale, list) else [scale]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0
+               for v in values):
+        raise PolicyFormatError(f"{path}: action_scale must be finite and positive")
     if desc["normalizer"] and not np.all(arrays["normalizer/std"] > 0):
         raise PolicyFormatError(f"{path}: normalizer/std must be positive")
 
 
 def policy_from_file(path: str | os.PathLike) -> tuple[Callable[[jax.Array], jax.Array], dict]:
     """(policy, description): ``policy(obs (B, obs_size)) -> (B, action_size)`` actions
-    ``action_scale · tanh(mean)``, jit-able, with the normaliser inside."""
+    ``action_scale · tanh(mean)``, jit-able, with the normaliser inside. ``action_scale`` is
+    one number (the pendulum's 2 N·m) or one per action (the docking vessel's N and rad)."""
     desc, params, normalizer = read_policy(path)
+    scale = desc["action_scale"]
+    per_action = isinstance(scale, list)
     module = DeterministicPolicy(
         hidden_layer_sizes=tuple(int(s) for s in desc["hidden_layer_sizes"]),
         action_size=int(desc["action_size"]), activation=desc["activation"],
-        action_scale=float(desc["action_scale"]),
+        action_scale=1.0 if per_action else float(scale),
         obs_mean=None if normalizer is None else tuple(map(float, normalizer[0])),
         obs_std=None if normalizer is None else tuple(map(float, normalizer[1])))
     params = jax.tree.map(jax.numpy.asarray, params)
+    scales = np.asarray(scale, np.float32) if per_action else None
 
     def policy(obs):
-        return module.apply(params, obs)
+        out = module.apply(params, obs)
+        return out * scales if per_action else out
 
     return policy, desc

@@ -1,4 +1,5 @@
-"""Training, export and evaluation of the shipped PPO policies (used by scripts/train_pendulum.py).
+"""Training, export and evaluation of the shipped PPO policies (scripts/train_pendulum.py,
+scripts/train_docking.py).
 
 Nothing here runs at import time; brax's PPO is imported only when training.
 """
@@ -29,14 +30,22 @@ def network_factory(network_cfg: dict[str, Any]):
         activation=ACTIVATIONS[network_cfg.get("activation", "swish")])
 
 
+def make_env(cfg: dict[str, Any]):
+    """The config's environment: ``envs.make(cfg["env"])``, with ``harbour=cfg["harbour"]``
+    when the config has a harbour section (docking)."""
+    kwargs = {"harbour": cfg["harbour"]} if "harbour" in cfg else {}
+    return envs.make(cfg["env"], **kwargs)
+
+
 def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print):
     """Run ``brax.training.agents.ppo.train`` with ``cfg["ppo"]``.
 
     Returns (make_policy, params, metrics, seconds, history); params are brax's
-    (normalizer, policy, value) parameters."""
+    (normalizer, policy, value) parameters. The env's own metrics (e.g. the docking env's
+    ``success`` and ``collision``, per eval episode) are recorded and printed too."""
     from brax.training.agents.ppo import train as ppo
 
-    env = envs.make(cfg["env"])
+    env = make_env(cfg)
     history = []
     start = time.perf_counter()
 
@@ -45,10 +54,16 @@ def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print):
         for k in ("eval/episode_reward", "eval/episode_reward_std"):
             if k in metrics:
                 row[k.split("/")[-1]] = float(metrics[k])
+        extra = ""
+        for k in sorted(metrics):
+            name = k.removeprefix("eval/episode_")
+            if k.startswith("eval/episode_") and not k.endswith("_std") and name != "reward":
+                row[name] = float(metrics[k])
+                extra += f"  {name} {row[name]:.3f}"
         history.append(row)
         progress(f"step {row['step']:>9,d}  {row['seconds']:7.1f} s  "
                  f"eval return {row.get('episode_reward', float('nan')):8.2f} "
-                 f"± {row.get('episode_reward_std', float('nan')):.2f}")
+                 f"± {row.get('episode_reward_std', float('nan')):.2f}{extra}")
 
     make_policy, params, metrics = ppo.train(
         environment=env, episode_length=int(cfg["episode_length"]), seed=int(cfg["seed"]),
@@ -58,20 +73,25 @@ def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print):
 
 def export_policy(path, params, cfg: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
     """Write brax PPO params (normalizer, policy, value) as a policy file (io.save_policy)."""
-    env = envs.make(cfg["env"])
+    env = make_env(cfg)
     normalizer = params[0]
     norm = None
     if cfg["ppo"].get("normalize_observations", False):
         norm = (np.asarray(normalizer.mean), np.asarray(normalizer.std))
+    if hasattr(env, "action_scale"):  # one scale per action (docking: N, N, rad, N, rad)
+        scale, units = [float(a) for a in env.action_scale], list(env.action_units)
+    else:  # the pendulum: one torque scale
+        scale, units = env.max_torque, "N·m"
     desc = {
         "env": cfg["env"], "obs_size": env.observation_size, "action_size": env.action_size,
-        "action_scale": env.max_torque, "action_units": "N·m",
+        "action_scale": scale, "action_units": units,
         "hidden_layer_sizes": list(cfg["network"]["policy_hidden_layer_sizes"]),
         "activation": cfg["network"].get("activation", "swish"),
         "distribution": "tanh_normal",
         "deterministic_action": "action_scale * tanh(mean), mean = first action_size outputs "
                                 "of the MLP on (obs - normalizer/mean) / normalizer/std",
-        "observation_names": ["cos_theta", "sin_theta", "theta_dot"],
+        "observation_names": list(getattr(env, "observation_names",
+                                          ["cos_theta", "sin_theta", "theta_dot"])),
         **(extra or {}),
     }
     io.save_policy(path, desc, jax.device_get(params[1]), norm)

@@ -1,0 +1,66 @@
+# Docking end to end: `python scripts/train_docking.py` (PPO, then evaluation over
+# `evaluation.episodes` episodes next to a random policy). Vessel figures: docs/vessel.md.
+# Frame: x north, y east (m), heading psi from north towards east (rad), as Fossen's NED.
+seed: 0
+env: docking
+episode_length: 400          # control steps of `harbour.dt` seconds (100 s)
+harbour:
+  dt: 0.25                   # control step, s
+  substeps: 4                # RK4 substeps per control step
+  # The basin: a 40 m x 30 m rectangle, quay wall along its north side (x = 40).
+  walls:                     # line segments [[x0, y0], [x1, y1]] (m)
+    - [[0.0, 0.0], [40.0, 0.0]]
+    - [[40.0, 0.0], [40.0, 30.0]]    # the quay
+    - [[40.0, 30.0], [0.0, 30.0]]
+    - [[0.0, 30.0], [0.0, 0.0]]
+  obstacles:                 # rectangles [x_min, y_min, x_max, y_max] (m)
+    - [33.0, 19.0, 40.0, 20.0]       # a pier, 7 m out from the quay, 2.5 m past the berthed bow
+    - [38.0, 6.0, 39.7, 11.0]        # a moored vessel along the quay, 2.5 m astern of the berth
+  berth: [38.64, 15.0, 1.5707963]    # x, y, psi: hull 1 m off the quay, heading east (parallel)
+  start:                     # reset distribution over the approach area
+    x: [25.0, 33.0]          # m (the berth is 5.6 to 13.6 m north of it)
+    y: [7.0, 23.0]           # m
+    heading_noise: 0.7854    # psi = bearing to the berth + U(-h, h), rad
+    surge: [0.0, 0.3]        # initial u, m/s (v = r = 0)
+    min_clearance: 1.5       # resample starts closer than this to any obstacle (m)
+  success:                   # docked: all of these at once (ends the episode)
+    distance: 0.5            # m, position error
+    heading: 0.17453293      # rad (10 degrees)
+    speed: 0.1               # m/s, sqrt(u^2 + v^2)
+    yaw_rate: 0.05           # rad/s
+  reward:
+    progress: 1.0            # per metre of progress in (shaped) distance to the berth
+    heading: 1.0             # weight of (1 - cos psi~) * near in the potential
+    speed: 2.0               # weight of |(u, v)| * near in the potential
+    yaw_rate: 2.0            # weight of |r| * near in the potential
+    near_scale: 2.0          # near = exp(-distance / near_scale)
+    dock_bonus: 0.05         # per step: exp(-(d/0.5)^2) exp(-(psi~/0.17)^2)
+    time: 0.005              # per-step cost
+    effort: 0.002            # per-step cost times mean squared normalised action
+    collision: 20.0          # penalty, ends the episode
+    success: 20.0            # bonus, ends the episode
+network:                     # brax PPO networks (tanh-normal policy)
+  policy_hidden_layer_sizes: [64, 64]
+  value_hidden_layer_sizes: [128, 128]
+  activation: swish
+ppo:                         # keyword arguments of brax.training.agents.ppo.train
+  num_timesteps: 20000000
+  num_evals: 20
+  num_eval_envs: 128
+  deterministic_eval: true
+  num_envs: 256
+  batch_size: 256
+  num_minibatches: 8
+  unroll_length: 20
+  num_updates_per_batch: 4
+  learning_rate: 0.0003
+  entropy_cost: 0.005
+  discounting: 0.99
+  gae_lambda: 0.95
+  clipping_epsilon: 0.2
+  reward_scaling: 1.0
+  max_grad_norm: 0.5
+  normalize_observations: true
+evaluation:
+  episodes: 500              # from the start distribution; same starts for the random policy
+  seed: 12345

@@ -1,0 +1,122 @@
+#!/usr/bin/env python
+"""Train the docking PPO policy with brax and ship it inside the package.
+
+    python scripts/train_docking.py                   # train (configs/docking.yaml), export, evaluate
+    python scripts/train_docking.py --timesteps 2000000 --out /tmp/dock   # a short trial
+    python scripts/train_docking.py --evaluate-only   # re-evaluate the shipped weights
+
+Writes lmtcfe_jax/policies/docking/policy.npz (flat arrays + JSON description, no pickle),
+training.json (settings, time, eval history) and evaluation.json (success rate, collision
+rate, final distance of the deterministic policy over ``evaluation.episodes`` episodes from
+the start distribution, next to a random policy's from the same starts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lmtcfe_jax import policies  # noqa: E402
+from lmtcfe_jax.envs import docking  # noqa: E402
+from lmtcfe_jax.policies import train  # noqa: E402
+
+
+def summarise(r: dict) -> dict:
+    n = len(r["success"])
+    docked = r["success"] > 0
+    return {
+        "episodes": n,
+        "success_rate": float(docked.mean()), "collision_rate": float((r["collision"] > 0).mean()),
+        "timeout_rate": float(((r["success"] == 0) & (r["collision"] == 0)).mean()),
+        "mean_final_distance_m": float(r["final_distance"].mean()),
+        "median_final_distance_m": float(np.median(r["final_distance"])),
+        "mean_final_heading_error_deg": float(np.degrees(r["final_heading_error"]).mean()),
+        "mean_final_speed_m_s": float(r["final_speed"].mean()),
+        "mean_steps_to_dock": float(r["steps"][docked].mean()) if docked.any() else None,
+    }
+
+
+def evaluate(out: Path, cfg: dict) -> dict:
+    env = train.make_env(cfg)
+    policy = policies.load(path=out / "policy.npz")
+    ev = cfg["evaluation"]
+    key = jax.random.PRNGKey(int(ev["seed"]))
+    t0 = time.perf_counter()
+    res = docking.evaluate(env, lambda obs, k: policy(obs), key, int(ev["episodes"]),
+                           cfg["episode_length"])
+    seconds = time.perf_counter() - t0
+    rnd = docking.evaluate(env, docking.random_command(env), key, int(ev["episodes"]),
+                           cfg["episode_length"])
+    assert np.allclose(res["initial_eta"], rnd["initial_eta"])  # same starts
+    tol = env.success_tol
+    record = {
+        "env": f"docking ({cfg['episode_length']} steps of {env.dt} s)",
+        "policy": "deterministic: (14, 25, pi/2, 25, pi/2) * tanh(mean) (N, N, rad, N, rad)",
+        "seed": int(ev["seed"]),
+        "success_definition": (f"within {tol['distance']} m and {np.degrees(tol['heading']):.0f} deg "
+                               f"of the berth pose, speed <= {tol['speed']} m/s, |r| <= "
+                               f"{tol['yaw_rate']} rad/s, no collision (ends the episode)"),
+        "trained": summarise(res),
+        "random": {"policy": "actions uniform in [-1, 1]^5 each step", **summarise(rnd)},
+        "per_episode": {
+            "initial_eta": res["initial_eta"].round(4).tolist(),
+            "success": res["success"].astype(int).tolist(),
+            "collision": res["collision"].astype(int).tolist(),
+            "final_distance": res["final_distance"].round(4).tolist(),
+        },
+        "rollout_seconds_including_compile": round(seconds, 2),
+    }
+    with open(out / "evaluation.json", "w") as fh:
+        json.dump(record, fh, indent=1)
+    for name in ("trained", "random"):
+        s = record[name]
+        print(f"{name:>8}: success {s['success_rate']:.1%}  collision {s['collision_rate']:.1%}  "
+              f"timeout {s['timeout_rate']:.1%}  mean final distance {s['mean_final_distance_m']:.2f} m  "
+              f"({s['episodes']} episodes)", flush=True)
+    return record
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=str(ROOT / "configs" / "docking.yaml"))
+    p.add_argument("--out", default=str(policies.DATA_DIR / "docking"),
+                   help="directory for policy.npz, training.json, evaluation.json")
+    p.add_argument("--timesteps", type=int, default=None, help="override ppo.num_timesteps")
+    p.add_argument("--num-evals", type=int, default=None, help="override ppo.num_evals")
+    p.add_argument("--evaluate-only", action="store_true")
+    args = p.parse_args(argv)
+    with open(args.config) as fh:
+        cfg = yaml.safe_load(fh)
+    if args.timesteps is not None:
+        cfg["ppo"]["num_timesteps"] = args.timesteps
+    if args.num_evals is not None:
+        cfg["ppo"]["num_evals"] = args.num_evals
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.evaluate_only:
+        print(f"PPO on {cfg['env']}: {cfg['ppo']}", flush=True)
+        _, params, _, seconds, history = train.train_ppo(cfg, progress=lambda s: print(s, flush=True))
+        print(f"trained in {seconds:.1f} s", flush=True)
+        settings = {"seed": cfg["seed"], "episode_length": cfg["episode_length"],
+                    "network": cfg["network"], "ppo": cfg["ppo"], "harbour": cfg["harbour"]}
+        train.export_policy(out / "policy.npz", params, cfg, extra={"training": settings})
+        with open(out / "training.json", "w") as fh:
+            json.dump({**settings, "train_seconds": round(seconds, 1), "history": history,
+                       "machine": f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
+                       "versions": {"jax": jax.__version__}}, fh, indent=1)
+    evaluate(out, cfg)
+
+
+if __name__ == "__main__":
+    main()
