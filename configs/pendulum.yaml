@@ -36,3 +36,24 @@ surrogate:                   # scripts/fit_pendulum_surrogate.py
   samples_per_round: 20000
   holdout: 10000
   seed: 0
+explain:                     # `lmtcfe explain pendulum [--config configs/pendulum.yaml]`: the embedded defaults
+  view: xy                   # xy: (cos θ, sin θ, θ̇) | theta: (θ, θ̇)
+  states: 10000              # on-policy states explained in one call
+  mode: contrast             # contrast ("what if") | target ("why not Y")
+  target: null               # target torque(s) N·m; null: each state's own torque + target_shift
+  target_shift: 0.5          # N·m (minus where plus would leave ±2 N·m)
+  target_tolerance: 0.05     # in output scales, for "target met"
+  feasibility: auto          # auto (circle in xy, none in theta) | none | circle (x²+y²=1 at every solver step)
+  output_bounds: null        # [lower, upper] N·m on the surrogate at x_cf, e.g. [-2, 2] (slower)
+  num_explanations: 1
+  candidates: all            # all | number of leaves from the tree ordering
+  alpha: 1.0
+  beta: 1.0
+  sparsity: 0.0
+  seed: 0                    # of the on-policy rollouts
+  episode_length: 200
+  policy: null               # policy file; null: the shipped one
+  surrogate: null            # tree file (FlatTree.save); null: the shipped one of the view
+  examples: 3                # explanations printed in words
+  figure_states: 6           # panels of figure.png (0: no figure)
+  out: lmtcfe_out/pendulum_{view}_{mode}   # results.npz, summary.json, figure.png; null: write nothing

@@ -1,10 +1,26 @@
 """``lmtcfe``: the command line.
 
-    lmtcfe explain [synthetic] [--states N] [--mode contrast|target] [--config FILE] ...
+    lmtcfe explain [pendulum|synthetic] [--states N] [--mode contrast|target] [--target Y ...]
+                   [--view xy|theta] [--feasibility auto|none|circle] [--config FILE]
+                   [--set KEY=VALUE ...] [--out DIR]
 
-The synthetic application: a built-in smooth 4-input, 2-output black box, a linear model
-tree fitted to it with :func:`lmtcfe_jax.fit_surrogate`, and explanations of states drawn
-uniformly from its domain, every one verified by the black box.
+Explains many states of an application in one call of :func:`lmtcfe_jax.explain`,
+verifies every counterfactual with the black box, prints a summary (states/s, statuses,
+validity, fidelity gap, mean |Δx| per feature, share feasible) and a few explanations in
+words, and writes ``results.npz`` (every array), ``summary.json`` and, for the pendulum,
+``figure.png`` to ``--out``.
+
+Applications (:mod:`lmtcfe_jax.apps`):
+
+* ``pendulum`` (default): the shipped PPO policy of Pendulum-v1 and its 220-leaf surrogate
+  in view ``xy`` (cos θ, sin θ, θ̇) or ``theta`` (θ, θ̇), on-policy states; settings in the
+  ``explain:`` section of ``configs/pendulum.yaml``;
+* ``synthetic``: a built-in smooth black box and a tree fitted to it
+  (``configs/synthetic.yaml``).
+
+Settings come from the application's defaults, then ``--config FILE``, then the options
+(``--set KEY=VALUE`` for any setting, the value read as YAML). An unknown key or a value
+of the wrong type is an error naming it.
 """
 
 from __future__ import annotations
@@ -15,113 +31,229 @@ import os
 import sys
 import time
 
-import jax
 import numpy as np
 import yaml
 
-from lmtcfe_jax.explain import Status, explain
-from lmtcfe_jax.report import describe, summarise
-from lmtcfe_jax.fit import LinearModelTreeRegressor
-from lmtcfe_jax.sampling import fit_surrogate
-from lmtcfe_jax.synthetic import make_function
+from lmtcfe_jax import apps
+from lmtcfe_jax.apps import ConfigError, PENDULUM_DEFAULTS, SYNTHETIC_DEFAULTS  # noqa: F401
 
-SYNTHETIC_DEFAULTS = {
-    "features": 4, "outputs": 2, "leaves": 128, "fit_rounds": 2, "fit_samples": 20000,
-    "states": 4096, "mode": "contrast", "target": None, "num_explanations": 1,
-    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "seed": 0,
-    "examples": 3, "out": None,
-}
+# Options of ``lmtcfe explain`` and the setting each one sets.
+_OPTIONS = ("states", "mode", "target", "view", "feasibility", "num_explanations",
+            "candidates", "alpha", "beta", "sparsity", "seed", "examples", "out")
 
 
-def load_config(path: str | None, defaults: dict) -> dict:
-    """Defaults updated from a YAML mapping; unknown keys are an error."""
+def load_config(path: str | None, defaults: dict, sections: tuple[str, ...] | None = None) -> dict:
+    """``defaults`` updated from the YAML mapping in ``path``; unknown keys are an error.
+
+    With ``sections`` (the pendulum's file layout), a file holding an ``explain:`` section
+    gives its settings from there, and its other top-level keys must be among
+    ``sections`` (they belong to the training and fitting scripts); a file without one
+    is read as a mapping of settings."""
     config = dict(defaults)
     if path is None:
         return config
     try:
         with open(path) as fh:
             loaded = yaml.safe_load(fh) or {}
+    except OSError as err:
+        raise SystemExit(f"error: cannot read config {path}: {err.strerror or err}")
     except yaml.YAMLError as err:
         raise SystemExit(f"error: {path} is not valid YAML: {err}")
     if not isinstance(loaded, dict):
         raise SystemExit(f"error: {path} must hold a mapping of settings, got {type(loaded).__name__}")
+    where = path
+    if sections is not None and "explain" in loaded:
+        unknown = sorted(set(loaded) - set(sections))
+        if unknown:
+            raise SystemExit(f"error: unknown top-level keys {unknown} in {path}; "
+                             f"known sections: {list(sections)}")
+        loaded, where = loaded["explain"] or {}, f"{path} (section explain)"
+        if not isinstance(loaded, dict):
+            raise SystemExit(f"error: the explain section of {path} must be a mapping of "
+                             f"settings, got {type(loaded).__name__}")
     unknown = sorted(set(loaded) - set(defaults))
     if unknown:
-        raise SystemExit(f"error: unknown keys {unknown} in {path}; known keys: {sorted(defaults)}")
+        raise SystemExit(f"error: unknown keys {unknown} in {where}; known keys: {sorted(defaults)}")
     config.update(loaded)
     return config
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lmtcfe", description="Counterfactual explanations through linear model trees.")
+    parser = argparse.ArgumentParser(
+        prog="lmtcfe", description="Counterfactual explanations through linear model trees.")
     sub = parser.add_subparsers(dest="command", required=True)
-    ex = sub.add_parser("explain", help="explain many states of an application in one call")
-    ex.add_argument("application", nargs="?", default="synthetic", choices=["synthetic"])
-    ex.add_argument("--config", help="YAML file of settings (see configs/)")
-    ex.add_argument("--states", type=int)
+    ex = sub.add_parser(
+        "explain", help="explain many states of an application in one call",
+        description="Explain many states in one call, verify every counterfactual with the "
+                    "black box, print a summary and write results.npz, summary.json "
+                    "(and figure.png) to --out.")
+    ex.add_argument("application", nargs="?", default=apps.DEFAULT_APPLICATION,
+                    choices=sorted(apps.APPLICATIONS),
+                    help=f"default {apps.DEFAULT_APPLICATION}")
+    ex.add_argument("--config", help="YAML file of settings (configs/pendulum.yaml: its "
+                                     "explain: section; configs/synthetic.yaml)")
+    ex.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="any setting, the value read as YAML (repeatable)")
+    ex.add_argument("--states", type=int, help="number of states explained")
     ex.add_argument("--mode", choices=["contrast", "target"])
-    ex.add_argument("--target", type=float, nargs="+", help="target outputs Y (target mode)")
+    ex.add_argument("--target", type=float, nargs="+",
+                    help="target outputs Y (target mode); pendulum default: each state's own "
+                         "torque + target_shift")
+    ex.add_argument("--view", choices=["xy", "theta"], help="pendulum feature view")
+    ex.add_argument("--feasibility", choices=["auto", "none", "circle"],
+                    help="pendulum: keep counterfactuals on the unit circle (auto: circle in xy)")
     ex.add_argument("--num-explanations", type=int, dest="num_explanations")
     ex.add_argument("--candidates", help="'all' or a number of leaves")
+    ex.add_argument("--alpha", type=float)
+    ex.add_argument("--beta", type=float)
     ex.add_argument("--sparsity", type=float)
     ex.add_argument("--seed", type=int)
-    ex.add_argument("--out", help="directory for results.npz and summary.json")
+    ex.add_argument("--examples", type=int, help="explanations printed in words")
+    ex.add_argument("--out", help="directory for results.npz, summary.json and figure.png "
+                                  "('none': write nothing)")
+    progress = ex.add_mutually_exclusive_group()
+    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
+                          help="show a progress bar (default: when stderr is a terminal)")
+    progress.add_argument("--no-progress", dest="progress", action="store_false")
     return parser
+
+
+def build_config(args, app: apps.Application) -> dict:
+    """The settings of ``app``: defaults, then ``--config``, then ``--set``, then options."""
+    config = load_config(args.config, app.defaults, app.file_sections)
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"error: --set expects KEY=VALUE, got {item!r}")
+        if key not in app.defaults:
+            raise SystemExit(f"error: unknown key {key!r} in --set; known keys of "
+                             f"{app.name}: {sorted(app.defaults)}")
+        try:
+            config[key] = yaml.safe_load(value)
+        except yaml.YAMLError as err:
+            raise SystemExit(f"error: --set {key}: the value is not valid YAML: {err}")
+    for key in _OPTIONS:
+        value = getattr(args, key)
+        if value is None:
+            continue
+        if key not in app.defaults:
+            raise SystemExit(f"error: --{key.replace('_', '-')} is not a setting of {app.name}")
+        config[key] = value
+    return config
+
+
+class _Progress:
+    """A tqdm bar over the job's stages on stderr (shown on a terminal or with --progress)."""
+
+    def __init__(self, stages: int, enabled: bool | None):
+        from tqdm.auto import tqdm
+        self.bar = tqdm(total=stages, disable=None if enabled is None else not enabled,
+                        file=sys.stderr, leave=False, bar_format="{l_bar}{bar}| {elapsed} {postfix}",
+                        dynamic_ncols=True)
+
+    def stage(self, text: str) -> None:
+        self.bar.set_description_str(text[:60])
+        self.bar.refresh()
+
+    def done(self) -> None:
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    config = load_config(args.config, SYNTHETIC_DEFAULTS)
-    config.update({k: v for k, v in vars(args).items()
-                   if k in SYNTHETIC_DEFAULTS and v is not None})
-    candidates = config["candidates"]
-    candidates = candidates if candidates == "all" else int(candidates)
-    m, n = int(config["features"]), int(config["outputs"])
+    app = apps.get(args.application)
+    config = build_config(args, app)
+    progress = _Progress(4, args.progress)
+    try:
+        return _run(app, config, progress)
+    except ConfigError as err:
+        raise SystemExit(f"error: setting {err}")
+    finally:
+        progress.close()
 
-    black_box = jax.jit(make_function(m, n, int(config["seed"])))
-    sampler = lambda key, num: jax.random.uniform(key, (num, m), minval=-1.0, maxval=1.0)
-    key = jax.random.PRNGKey(int(config["seed"]))
-    fit_key, state_key = jax.random.split(key)
-    print(f"fitting a {config['leaves']}-leaf linear model tree to the synthetic {m}-input, {n}-output black box")
-    tree, report = fit_surrogate(
-        black_box, sampler, key=fit_key, rounds=int(config["fit_rounds"]),
-        samples_per_round=int(config["fit_samples"]),
-        estimator=LinearModelTreeRegressor(max_leaves=int(config["leaves"]), min_samples_leaf=20))
-    print(report)
 
-    states = np.asarray(sampler(state_key, int(config["states"])))
-    kwargs = dict(mode=config["mode"], black_box=black_box, candidates=candidates,
-                  num_explanations=int(config["num_explanations"]), alpha=float(config["alpha"]),
-                  beta=float(config["beta"]), sparsity=float(config["sparsity"]))
-    if config["mode"] == "target":
-        target = config["target"]
-        kwargs["target"] = (np.asarray(target, np.float32) if target is not None
-                            else np.asarray(black_box(states[:1]))[0] + 0.5 * np.asarray(tree.output_scale) / 4)
-    print(f"explaining {len(states)} states ({config['mode']} mode, candidates={candidates}) ...")
+def _run(app, config: dict, progress: _Progress) -> int:
+    from lmtcfe_jax.explain import Status, explain
+    from lmtcfe_jax.report import describe, format_summary, summarise
+    import jax
+
+    progress.stage(f"{app.name}: preparing")
+    job = app.prepare(config, progress=lambda text: print(text, flush=True))
+    progress.done()
+    print(job.title)
+    if job.fidelity is not None:
+        print(f"surrogate: {job.tree.num_leaves} leaves; {job.fidelity}")
+    c = apps._common(config)
+    kwargs = job.explain_kwargs
+    print(f"explaining {len(job.states)} states ({kwargs['mode']} mode, "
+          f"candidates={kwargs['candidates']}) ...", flush=True)
+    progress.stage("compiling + first explain call")
     start = time.perf_counter()
-    result = jax.block_until_ready(explain(tree, states, **kwargs))
+    try:
+        result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"error: {err}")
     first_call = time.perf_counter() - start
+    progress.done()
+    progress.stage("explain (timed second call)")
     start = time.perf_counter()
-    result = jax.block_until_ready(explain(tree, states, **kwargs))
+    result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
     elapsed = time.perf_counter() - start
-    summary = summarise(result, elapsed, first_call)
-    summary["fidelity"] = report.to_dict()
-    print(json.dumps({k: v for k, v in summary.items() if k != "fidelity"}, indent=1))
-    for i in np.flatnonzero(np.asarray(result.status) == Status.OK)[: int(config["examples"])]:
-        print(describe(result, int(i)))
-    if config["out"]:
-        write_results(config["out"], result, summary)
+    progress.done()
+
+    summary = summarise(result, elapsed, first_call, feature_names=job.feature_names,
+                        feature_units=job.feature_units, output_names=job.output_names,
+                        output_units=job.output_units)
+    summary = {"application": app.name, "mode": kwargs["mode"], **summary}
+    if job.summary_extra is not None:
+        summary.update(job.summary_extra(result))
+    if job.fidelity is not None:
+        summary["fidelity"] = job.fidelity.to_dict()
+    summary["settings"] = {k: v for k, v in config.items()}
+    print(format_summary(summary))
+    ok = np.flatnonzero(np.asarray(result.status) == Status.OK)
+    if c["examples"] and ok.size:
+        print("explanations:")
+        pick = ok[np.unique(np.linspace(0, ok.size - 1, min(c["examples"], ok.size)).round().astype(int))]
+        for i in pick:
+            print("  " + describe(result, int(i), feature_names=job.feature_names,
+                                  feature_units=job.feature_units,
+                                  output_names=job.output_phrases or job.output_names,
+                                  output_units=job.output_units))
+    progress.stage("writing results")
+    out = c["out"]
+    if out:
+        out = out.format(**{k: v for k, v in config.items() if isinstance(v, (str, int, float))})
+        arrays = job.arrays_extra(result) if job.arrays_extra is not None else {}
+        write_results(out, result, summary, arrays)
+        if job.figure is not None:
+            path = os.path.join(out, "figure.png")
+            job.figure(result, path)
+            print(f"wrote {path}")
+    progress.done()
     return 0
 
 
-def write_results(out_dir: str, result, summary: dict) -> None:
-    """results.npz with every array of the Explanation, and summary.json."""
+def write_results(out_dir: str, result, summary: dict, extra_arrays: dict | None = None) -> None:
+    """results.npz with every array of the Explanation (and ``extra_arrays``), and summary.json."""
     os.makedirs(out_dir, exist_ok=True)
     arrays = {k: np.asarray(v) for k, v in vars(result).items() if v is not None}
+    arrays.update({k: np.asarray(v) for k, v in (extra_arrays or {}).items()})
     np.savez_compressed(os.path.join(out_dir, "results.npz"), **arrays)
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=1)
+        json.dump(summary, fh, indent=1, default=_json_default)
     print(f"wrote {out_dir}/results.npz and {out_dir}/summary.json")
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.integer, np.floating)):
+        return value.item()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
 
 
 if __name__ == "__main__":

@@ -7,16 +7,31 @@ import numpy as np
 from lmtcfe_jax.explain import Explanation, Status
 
 
-def summarise(result: Explanation, seconds: float, first_call_seconds: float | None = None) -> dict:
+def summarise(result: Explanation, seconds: float, first_call_seconds: float | None = None, *,
+              feature_names=None, feature_units=None, output_names=None,
+              output_units=None) -> dict:
     """Headline figures of an Explanation (best explanation per state) as a JSON-ready dict:
-    speed, statuses, objective, mean |dx| per feature, fidelity gap and target validity."""
+    speed, statuses (and the share not OK), objective, mean |dx| per feature, fidelity gap
+    per output, target validity (target mode) or the share whose black-box output moved
+    the way the tree predicted (contrast mode). Names and units label the per-feature and
+    per-output figures (``mean_abs_dx_by_feature``, ``mean_fidelity_gap_by_output``)."""
     num_states = int(result.status.shape[0])
     status = np.bincount(np.asarray(result.status), minlength=len(Status))
     valid = np.asarray(result.valid[:, 0])
+    m = int(result.states.shape[1])
+    n = int(result.reference_output.shape[1])
+    feature_names = list(feature_names or [f"x{j}" for j in range(m)])
+    output_names = list(output_names or [f"y{j}" for j in range(n)])
     summary = {
         "states": num_states, "seconds": round(seconds, 4),
         "states_per_s": round(num_states / seconds, 1),
         "status": {s.name.lower(): int(status[s]) for s in Status},
+        "share_not_ok": round(float(1.0 - status[Status.OK] / num_states), 4),
+        "explained_share": round(float(valid.mean()), 4),
+        "feature_names": feature_names,
+        "feature_units": list(feature_units or [""] * m),
+        "output_names": output_names,
+        "output_units": list(output_units or [""] * n),
     }
     if first_call_seconds is not None:
         summary["first_call_s"] = round(first_call_seconds, 3)
@@ -24,12 +39,57 @@ def summarise(result: Explanation, seconds: float, first_call_seconds: float | N
         dx = np.abs(np.asarray(result.x_cf[:, 0]) - np.asarray(result.states))[valid]
         summary["mean_objective"] = round(float(np.asarray(result.objective[:, 0])[valid].mean()), 6)
         summary["mean_abs_dx"] = np.asarray(dx.mean(axis=0), np.float64).round(5).tolist()
+        summary["mean_abs_dx_by_feature"] = dict(zip(feature_names, summary["mean_abs_dx"]))
         summary["mean_features_changed"] = round(float(np.asarray(result.changed[:, 0])[valid].sum(axis=1).mean()), 4)
         if result.fidelity_gap is not None:
-            summary["mean_fidelity_gap"] = np.asarray(np.asarray(result.fidelity_gap[:, 0])[valid].mean(axis=0), np.float64).round(5).tolist()
+            gap = np.asarray(result.fidelity_gap[:, 0], np.float64)[valid]
+            summary["mean_fidelity_gap"] = gap.mean(axis=0).round(5).tolist()
+            summary["max_fidelity_gap"] = gap.max(axis=0).round(5).tolist()
+            summary["mean_fidelity_gap_by_output"] = dict(zip(output_names, summary["mean_fidelity_gap"]))
         if result.target_met is not None:
             summary["target_met_share"] = round(float(np.asarray(result.target_met[:, 0])[valid].mean()), 4)
+        if result.target is None and result.y_cf_black_box is not None:
+            y = np.asarray(result.reference_output, np.float64)[valid]
+            d_tree = np.asarray(result.y_cf_tree[:, 0], np.float64)[valid] - y
+            d_bb = np.asarray(result.y_cf_black_box[:, 0], np.float64)[valid] - y
+            agree = np.all((np.sign(d_tree) == np.sign(d_bb)) | (np.abs(d_tree) < 1e-6), axis=1)
+            summary["same_direction_share"] = round(float(agree.mean()), 4)
     return summary
+
+
+def format_summary(summary: dict) -> str:
+    """The summary of :func:`summarise` (and an application's additions) as aligned lines."""
+    units = dict(zip(summary.get("feature_names", []), summary.get("feature_units", [])))
+    out_units = dict(zip(summary.get("output_names", []), summary.get("output_units", [])))
+    rows = []
+    if "first_call_s" in summary:
+        rows.append(("first call (compile + run)", f"{summary['first_call_s']:.2f} s"))
+    rows.append(("explain (second call)", f"{summary['seconds']:.3f} s for {summary['states']:,} "
+                 f"states: {summary['states_per_s']:,.0f} states/s"))
+    st = summary["status"]
+    rows.append(("status", ", ".join(f"{k} {v}" for k, v in st.items())
+                 + f" (not ok: {100 * summary['share_not_ok']:.2f}%)"))
+    if "target_met_share" in summary:
+        rows.append(("valid: target met by the black box", f"{100 * summary['target_met_share']:.2f}% of explained"))
+    if "same_direction_share" in summary:
+        rows.append(("valid: black box moves as the tree says",
+                     f"{100 * summary['same_direction_share']:.2f}% of explained"))
+    if "mean_fidelity_gap_by_output" in summary:
+        rows.append(("fidelity gap |tree - black box| at x_cf", ", ".join(
+            f"{k} mean {v:.4g}{_unit(out_units.get(k, ''))} (max {mx:.3g})"
+            for (k, v), mx in zip(summary["mean_fidelity_gap_by_output"].items(),
+                                  summary["max_fidelity_gap"]))))
+    if "mean_abs_dx_by_feature" in summary:
+        rows.append(("mean |dx|", ", ".join(f"{k} {v:.4g}{_unit(units.get(k, ''))}"
+                                            for k, v in summary["mean_abs_dx_by_feature"].items())))
+        rows.append(("mean features changed", f"{summary['mean_features_changed']:.3g}"))
+    if "feasible_share" in summary:
+        share = summary["feasible_share"]
+        rows.append((f"feasible (|x²+y²-1| <= {summary.get('feasible_tolerance', 1e-3):g})",
+                     "n/a" if share is None else
+                     f"{100 * share:.2f}% (projection: {summary.get('feasibility', '?')})"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
 
 def describe(result: Explanation, i: int, rank: int = 0, feature_names=None, output_names=None,
