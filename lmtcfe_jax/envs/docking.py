@@ -11,8 +11,10 @@ weights. Frame: x north, y east, heading ψ from north towards east.
     x̃, ỹ      berth position relative to the vessel, body frame (m)
     ψ̃         berth heading − vessel heading, wrapped to [−π, π) (rad)
     d_obs     distance from the hull (a 3 m × 0.72 m rectangle) to the nearest obstacle
-              point, quay walls included (m)
-    ψ̃_obs     bearing of that point from the vessel's origin relative to its heading (rad)
+              point, quay walls included (m): exact polygon-segment distance
+    ψ̃_obs     bearing of that point from the vessel's origin relative to its heading,
+              wrapped (rad); where a stretch of points is equally near (a side parallel to a
+              wall) the point is the middle of it
     u, v, r   body velocities (m/s, m/s, rad/s)
 
 **Actions**: 5 in [−1, 1] (Brax ``step``), scaled to (F_bow N, F_port N, α_port rad,
@@ -45,6 +47,7 @@ from lmtcfe_jax.envs import vessel as vs
 
 CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "docking.yaml"
 EPISODE_LENGTH = 400
+TIE_TOLERANCE = 1e-3  # m: obstacle points this close to the nearest distance count as nearest
 OBSERVATION_NAMES = ("x_berth", "y_berth", "psi_berth", "d_obs", "psi_obs", "u", "v", "r")
 OBSERVATION_UNITS = ("m", "m", "rad", "m", "rad", "m/s", "m/s", "rad/s")
 
@@ -117,7 +120,8 @@ def hull_in_world(corners, eta):
 
 def nearest_obstacle(corners, segments, eta):
     """(d_obs, nearest obstacle point (2,)): exact distance between the hull rectangle and the
-    obstacle segments (0 where an edge crosses a segment)."""
+    obstacle segments (0 where an edge crosses a segment); the point is the mean of the
+    candidate obstacle points within :data:`TIE_TOLERANCE` of the minimum."""
     hull = hull_in_world(corners, eta)
     p0, p1 = hull, jnp.roll(hull, -1, axis=0)              # (4, 2) hull edges
     q0, q1 = segments[:, 0], segments[:, 1]                 # (S, 2)
@@ -135,12 +139,13 @@ def nearest_obstacle(corners, segments, eta):
     crossing = (c1 * c2 < 0) & (c3 * c4 < 0)
     d = jnp.stack([d1, d2, d3, d4], -1)                     # (4, S, 4)
     pts = jnp.stack([n1, n2, n3, n4], -2)                   # (4, S, 4, 2)
-    k = jnp.argmin(d, -1)
-    dmin = jnp.take_along_axis(d, k[..., None], -1)[..., 0]
-    pmin = jnp.take_along_axis(pts, k[..., None, None], -2)[..., 0, :]
-    dmin = jnp.where(crossing, 0.0, dmin)
-    flat = jnp.argmin(dmin.reshape(-1))
-    return dmin.reshape(-1)[flat], pmin.reshape(-1, 2)[flat]
+    d = jnp.where(crossing[..., None], 0.0, d)
+    dmin = jnp.min(d)
+    # Where several points are (equally) nearest, e.g. a hull side parallel to a wall, the
+    # nearest point is their mean: the middle of the nearest stretch, not an arbitrary end.
+    w = (d <= dmin + TIE_TOLERANCE).astype(d.dtype)
+    point = jnp.einsum("...,...k->k", w, pts) / jnp.sum(w)
+    return dmin, point
 
 
 class DockingEnv(Env):
