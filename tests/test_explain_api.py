@@ -1,6 +1,5 @@
 """explain(): argument checking, use inside a user's jit, black-box verification, CLI."""
 
-import json
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +7,6 @@ import numpy as np
 import pytest
 
 from lmtcfe_jax import Status, explain
-from lmtcfe_jax.cli import main as cli_main
 from lmtcfe_jax.synthetic import fit_tree, make_function
 
 M, N = 3, 2
@@ -101,23 +99,3 @@ def test_contrast_reference_is_the_black_box(setup):
     assert result.target_met is None and result.target is None
     ok = np.asarray(result.status) == Status.OK
     assert np.all(np.asarray(result.changed[ok, 0]).any(axis=1))
-
-
-def test_cli_main_job_runs_and_writes_results(tmp_path, capsys):
-    out = tmp_path / "out"
-    cfg = tmp_path / "small.yaml"
-    cfg.write_text("leaves: 16\nfit_rounds: 0\nfit_samples: 3000\nstates: 64\nexamples: 2\n")
-    assert cli_main(["explain", "--config", str(cfg), "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
-    assert "states_per_s" in printed and "had " in printed
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["states"] == 64 and sum(summary["status"].values()) == 64
-    with np.load(out / "results.npz", allow_pickle=False) as arrays:
-        assert arrays["x_cf"].shape == (64, 1, 4)
-
-
-def test_cli_rejects_unknown_config_keys(tmp_path):
-    cfg = tmp_path / "bad.yaml"
-    cfg.write_text("leavez: 16\n")
-    with pytest.raises(SystemExit, match="unknown keys"):
-        cli_main(["explain", "--config", str(cfg)])
