@@ -30,21 +30,24 @@ harbour:
     yaw_rate: 0.05           # rad/s
   reward:
     progress: 1.0            # per metre of progress in (shaped) distance to the berth
-    heading: 1.0             # weight of (1 - cos psi~) * near in the potential
+    heading: 1.0             # weight of |psi~| * near in the potential (per rad)
     speed: 2.0               # weight of |(u, v)| * near in the potential
     yaw_rate: 2.0            # weight of |r| * near in the potential
     near_scale: 2.0          # near = exp(-distance / near_scale)
-    dock_bonus: 0.05         # per step: exp(-(d/0.5)^2) exp(-(psi~/0.17)^2)
+    dock_bonus: 0.1          # per step, times exp(-d / bonus_distance) exp(-|psi~| / bonus_heading)
+    bonus_distance: 0.5      # m
+    bonus_heading: 0.2       # rad
     time: 0.005              # per-step cost
     effort: 0.002            # per-step cost times mean squared normalised action
     collision: 20.0          # penalty, ends the episode
-    success: 20.0            # bonus, ends the episode
+    success: 50.0            # bonus, ends the episode (> the discounted holding bonus, 10)
 network:                     # brax PPO networks (tanh-normal policy)
   policy_hidden_layer_sizes: [64, 64]
   value_hidden_layer_sizes: [128, 128]
   activation: swish
+max_train_minutes: 44        # wall-clock cap: stop at the first evaluation after it
 ppo:                         # keyword arguments of brax.training.agents.ppo.train
-  num_timesteps: 20000000
+  num_timesteps: 28000000
   num_evals: 20
   num_eval_envs: 128
   deterministic_eval: true

@@ -10,7 +10,14 @@ The pendulum (observation (cos θ, sin θ, θ̇)) has two views:
 * ``"theta"``: (θ, θ̇) with θ ∈ [−π, π] (0 = upright); ``from_observation`` takes
   θ = atan2(sin θ, cos θ).
 
-``get("pendulum", "theta")`` returns a view.
+The docking vessel (:mod:`lmtcfe_jax.envs.docking`) has one view, ``"obs"`` (its default):
+its 8 observations (x̃, ỹ, ψ̃, d_obs, ψ̃_obs, u, v, r) themselves, in m, rad, m/s and rad/s,
+with bounds over the 40 m × 30 m basin (x̃, ỹ within its diagonal, d_obs up to half its
+width) and the vessel's speed range (top surge speed 1.31 m/s; sway and yaw rate under full
+lateral thrust and turning moment about 0.4 m/s and 1.26 rad/s, with margin).
+
+``get("pendulum", "theta")`` returns a view; ``get("docking")`` the env's default view
+(:data:`DEFAULT_VIEWS`).
 """
 
 from __future__ import annotations
@@ -74,6 +81,10 @@ def _obs_to_theta(obs):
 
 _MAX_SPEED = 8.0  # Pendulum-v1's velocity clip
 
+_DOCKING_NAMES = ("x_berth", "y_berth", "psi_berth", "d_obs", "psi_obs", "u", "v", "r")
+_DOCKING_UNITS = ("m", "m", "rad", "m", "rad", "m/s", "m/s", "rad/s")
+_DOCKING_BOUND = np.array([50.0, 50.0, np.pi, 15.0, np.pi, 1.4, 1.0, 1.5], np.float32)
+
 _VIEWS = {
     ("pendulum", "xy"): FeatureView(
         name="xy", feature_names=("cos_theta", "sin_theta", "theta_dot"),
@@ -85,11 +96,20 @@ _VIEWS = {
         to_observation=_theta_to_obs, from_observation=_obs_to_theta,
         lower=np.array([-np.pi, -_MAX_SPEED], np.float32),
         upper=np.array([np.pi, _MAX_SPEED], np.float32)),
+    ("docking", "obs"): FeatureView(
+        name="obs", feature_names=_DOCKING_NAMES, feature_units=_DOCKING_UNITS,
+        to_observation=_identity, from_observation=_identity,
+        lower=np.where(np.arange(8) == 3, 0.0, -_DOCKING_BOUND).astype(np.float32),
+        upper=_DOCKING_BOUND.copy()),
 }
+DEFAULT_VIEWS = {"pendulum": "xy", "docking": "obs"}
 
 
-def get(env: str, view: str) -> FeatureView:
-    """The feature view ``view`` of environment ``env`` (``get("pendulum", "xy")``)."""
+def get(env: str, view: str | None = None) -> FeatureView:
+    """The feature view ``view`` of environment ``env`` (``get("pendulum", "xy")``); without
+    ``view``, the env's default view (:data:`DEFAULT_VIEWS`)."""
+    if view is None and env in DEFAULT_VIEWS:
+        view = DEFAULT_VIEWS[env]
     if (env, view) not in _VIEWS:
         known = sorted(v for e, v in _VIEWS if e == env)
         raise ValueError(f"no view {view!r} of {env!r}; known: {known or sorted({e for e, _ in _VIEWS})}")
@@ -101,4 +121,4 @@ def names(env: str) -> list[str]:
     return [v for e, v in _VIEWS if e == env]
 
 
-__all__ = ["FeatureView", "get", "names"]
+__all__ = ["DEFAULT_VIEWS", "FeatureView", "get", "names"]

@@ -5,6 +5,9 @@
     python scripts/train_docking.py --timesteps 2000000 --out /tmp/dock   # a short trial
     python scripts/train_docking.py --evaluate-only   # re-evaluate the shipped weights
 
+Training stops at ppo.num_timesteps or, at the first evaluation after max_train_minutes of
+wall clock (the config's; --max-minutes), with the weights of that evaluation.
+
 Writes lmtcfe_jax/policies/docking/policy.npz (flat arrays + JSON description, no pickle),
 training.json (settings, time, eval history) and evaluation.json (success rate, collision
 rate, final distance of the deterministic policy over ``evaluation.episodes`` episodes from
@@ -30,6 +33,10 @@ sys.path.insert(0, str(ROOT))
 from lmtcfe_jax import policies  # noqa: E402
 from lmtcfe_jax.envs import docking  # noqa: E402
 from lmtcfe_jax.policies import train  # noqa: E402
+
+
+class TimeUp(Exception):
+    """The wall-clock cap (max_train_minutes) was reached at an evaluation."""
 
 
 def summarise(r: dict) -> dict:
@@ -94,6 +101,9 @@ def main(argv=None) -> None:
                    help="directory for policy.npz, training.json, evaluation.json")
     p.add_argument("--timesteps", type=int, default=None, help="override ppo.num_timesteps")
     p.add_argument("--num-evals", type=int, default=None, help="override ppo.num_evals")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop at the first evaluation after this many minutes of training "
+                        "(default max_train_minutes of the config) and keep those weights")
     p.add_argument("--evaluate-only", action="store_true")
     args = p.parse_args(argv)
     with open(args.config) as fh:
@@ -106,10 +116,30 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     if not args.evaluate_only:
         print(f"PPO on {cfg['env']}: {cfg['ppo']}", flush=True)
-        _, params, _, seconds, history = train.train_ppo(cfg, progress=lambda s: print(s, flush=True))
-        print(f"trained in {seconds:.1f} s", flush=True)
         settings = {"seed": cfg["seed"], "episode_length": cfg["episode_length"],
                     "network": cfg["network"], "ppo": cfg["ppo"], "harbour": cfg["harbour"]}
+
+        latest, history, t0 = {}, [], time.perf_counter()
+        limit = 60.0 * float(args.max_minutes if args.max_minutes is not None
+                             else cfg.get("max_train_minutes", 1e9))
+
+        def snapshot(step, params):
+            latest.update(step=step, params=params)
+
+        def progress(line):
+            print(line, flush=True)
+            if time.perf_counter() - t0 > limit and latest["step"] < cfg["ppo"]["num_timesteps"]:
+                raise TimeUp
+
+        try:
+            _, params, _, seconds, _ = train.train_ppo(cfg, progress=progress, on_params=snapshot,
+                                                       history=history)
+            steps = int(cfg["ppo"]["num_timesteps"])
+        except TimeUp:  # keep the weights of the last evaluation
+            params, steps, seconds = latest["params"], int(latest["step"]), time.perf_counter() - t0
+            print(f"stopped at the {limit / 60:.0f}-minute cap after {steps:,d} env steps", flush=True)
+        print(f"trained in {seconds:.1f} s", flush=True)
+        settings["env_steps_trained"] = steps
         train.export_policy(out / "policy.npz", params, cfg, extra={"training": settings})
         with open(out / "training.json", "w") as fh:
             json.dump({**settings, "train_seconds": round(seconds, 1), "history": history,

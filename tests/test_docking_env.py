@@ -145,3 +145,15 @@ def test_evaluate_random_policy_runs():
     r = dk.evaluate(ENV, dk.random_command(ENV), jax.random.PRNGKey(0), 16, episode_length=40)
     assert r["success"].shape == (16,) and np.all(r["steps"] <= 40)
     assert np.all((r["success"] + r["collision"]) <= 1)
+
+
+def test_docking_view():
+    from lmtcfe_jax import views
+    v = views.get("docking")
+    assert v is views.get("docking", "obs") and views.names("docking") == ["obs"]
+    assert v.feature_names == ENV.observation_names and v.feature_units == dk.OBSERVATION_UNITS
+    assert views.get("pendulum").name == "xy"
+    s = jax.vmap(ENV.reset)(jax.random.split(jax.random.PRNGKey(2), 500))
+    obs = np.asarray(s.obs)
+    np.testing.assert_array_equal(np.asarray(v.from_observation(obs)), obs)
+    assert np.all(obs >= v.lower) and np.all(obs <= v.upper)

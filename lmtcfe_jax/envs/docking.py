@@ -21,9 +21,10 @@ weights. Frame: x north, y east, heading ψ from north towards east.
 F_stbd N, α_stbd rad); :meth:`DockingEnv.step_command` takes the physical command.
 
 **Reward** (per control step): potential-based progress ``k (Φ(s') − Φ(s))`` with
-``Φ = −(d + w_ψ (1 − cos ψ̃) n + w_U |(u, v)| n + w_r |r| n)``, ``n = exp(−d / near_scale)``
-(d the distance to the berth position: approach, then align and slow down near it), a small
-bonus for being at the berth pose, a time cost, an effort cost; a collision (hull touching a
+``Φ = −(d + w_ψ |ψ̃| n + w_U |(u, v)| n + w_r |r| n)``, ``n = exp(−d / near_scale)``
+(d the distance to the berth position: approach, then align and slow down near it), a
+per-step bonus ``b exp(−d / d_b) exp(−|ψ̃| / ψ_b)`` for being near the berth pose, a time
+cost, an effort cost; a collision (hull touching a
 wall or obstacle) costs ``collision`` and ends the episode; docking (within the success
 tolerances: position, heading, speed, yaw rate) earns ``success`` and ends the episode.
 ``done`` is float32; episodes are truncated after :data:`EPISODE_LENGTH` steps by Brax's
@@ -62,8 +63,8 @@ DEFAULT_HARBOUR: dict[str, Any] = {
               "surge": [0.0, 0.3], "min_clearance": 1.5},
     "success": {"distance": 0.5, "heading": 0.17453293, "speed": 0.1, "yaw_rate": 0.05},
     "reward": {"progress": 1.0, "heading": 1.0, "speed": 2.0, "yaw_rate": 2.0,
-               "near_scale": 2.0, "dock_bonus": 0.05, "time": 0.005, "effort": 0.002,
-               "collision": 20.0, "success": 20.0},
+               "near_scale": 2.0, "dock_bonus": 0.1, "bonus_distance": 0.5, "bonus_heading": 0.2,
+               "time": 0.005, "effort": 0.002, "collision": 20.0, "success": 50.0},
 }
 
 
@@ -199,7 +200,7 @@ class DockingEnv(Env):
         d, psi_err, _ = self.berth_error(ps.eta)
         near = jnp.exp(-d / w["near_scale"])
         speed = jnp.sqrt(ps.nu[0] ** 2 + ps.nu[1] ** 2 + 1e-12)
-        return -(d + near * (w["heading"] * (1 - jnp.cos(psi_err)) + w["speed"] * speed
+        return -(d + near * (w["heading"] * jnp.abs(psi_err) + w["speed"] * speed
                              + w["yaw_rate"] * jnp.abs(ps.nu[2])))
 
     def status(self, ps: VesselState):
@@ -263,7 +264,7 @@ class DockingEnv(Env):
         w = self.reward_cfg
         d, psi_err, _ = self.berth_error(eta)
         a = command / jnp.asarray(self.action_scale, jnp.float32)
-        at_pose = jnp.exp(-(d / 0.5) ** 2) * jnp.exp(-(psi_err / 0.17) ** 2)
+        at_pose = jnp.exp(-d / w["bonus_distance"]) * jnp.exp(-jnp.abs(psi_err) / w["bonus_heading"])
         reward = (w["progress"] * (self.potential(new) - self.potential(ps))
                   + w["dock_bonus"] * at_pose - w["time"] - w["effort"] * jnp.mean(a ** 2)
                   - w["collision"] * collided + w["success"] * docked)

@@ -37,16 +37,21 @@ def make_env(cfg: dict[str, Any]):
     return envs.make(cfg["env"], **kwargs)
 
 
-def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print):
+def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print,
+              on_params: Callable[[int, Any], None] | None = None, history: list | None = None):
     """Run ``brax.training.agents.ppo.train`` with ``cfg["ppo"]``.
 
     Returns (make_policy, params, metrics, seconds, history); params are brax's
     (normalizer, policy, value) parameters. The env's own metrics (e.g. the docking env's
-    ``success`` and ``collision``, per eval episode) are recorded and printed too."""
+    ``success`` and ``collision``, per eval episode) are recorded and printed too.
+    ``on_params(step, params)``, when given, is called with the parameters at every
+    evaluation (e.g. to export the latest policy while a long run goes on), before that
+    evaluation's ``progress``; ``history``, when given, is the list the evaluation rows are
+    appended to (so that a caller stopping the run from ``progress`` keeps them)."""
     from brax.training.agents.ppo import train as ppo
 
     env = make_env(cfg)
-    history = []
+    history = [] if history is None else history
     start = time.perf_counter()
 
     def progress_fn(step, metrics):
@@ -67,7 +72,10 @@ def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print):
 
     make_policy, params, metrics = ppo.train(
         environment=env, episode_length=int(cfg["episode_length"]), seed=int(cfg["seed"]),
-        network_factory=network_factory(cfg["network"]), progress_fn=progress_fn, **cfg["ppo"])
+        network_factory=network_factory(cfg["network"]), progress_fn=progress_fn,
+        **({"policy_params_fn": lambda step, _, params: on_params(int(step), params)}
+           if on_params is not None else {}),
+        **cfg["ppo"])
     return make_policy, params, metrics, time.perf_counter() - start, history
 
 
