@@ -21,7 +21,7 @@ import numpy as np
 
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (CHANGE_TOLERANCE, Constraints, LeafProblem, Weights,
-                                feasible_box, leaf_problem, lower_bound, objective)
+                                feasible_box, leaf_problem, lower_bounds, objective)
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, output_bounds_met, solve_leaf
 from lmtcfe_jax.tree import FlatTree
 
@@ -285,7 +285,13 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
     k, P = num_explanations, min(leaf_chunk, cand.shape[1])
     per_leaf = jax.vmap(leaf_problem, (None, 0, None, None, None))
     problems = jax.vmap(per_leaf, (None, 0, 0, 0, None))
-    bound = jax.vmap(jax.vmap(lower_bound, (0, None)), (0, None))(problems(tree, cand, x, r, cons), wts)
+    boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
+    lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
+    if cand.shape[1] == tree.num_leaves:  # all leaves, in order: no per-state copies
+        coef, intercept = tree.coef, tree.intercept
+    else:
+        coef, intercept = tree.coef[cand], tree.intercept[cand]
+    bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
     solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,

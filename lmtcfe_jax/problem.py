@@ -101,31 +101,46 @@ def objective(p: LeafProblem, x_new: jax.Array, wts: Weights) -> jax.Array:
             + wts.sparsity * jnp.sum(changed))
 
 
-def output_interval(p: LeafProblem) -> tuple[jax.Array, jax.Array]:
-    """Exact range of each component of e over the leaf's box (unbatched): (n,), (n,).
-    Written around the box point nearest x so that open (infinite) sides stay exact."""
-    near = jnp.clip(p.x, p.lower, p.upper)
-    base = p.e0 + p.coef @ (near - p.x)
-    up, down = p.upper - near, near - p.lower                        # >= 0, maybe inf
-    c = p.coef
-    rise = jnp.where(c > 0, c * up, jnp.where(c < 0, -c * down, 0.0))
-    fall = jnp.where(c > 0, c * down, jnp.where(c < 0, -c * up, 0.0))
-    return base - jnp.sum(fall, axis=-1), base + jnp.sum(rise, axis=-1)
+def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
+                 coef: jax.Array, intercept: jax.Array, feasible: jax.Array,
+                 cons: Constraints, wts: Weights) -> jax.Array:
+    """Lower bounds on J for S states over K leaves at once, +inf where a leaf is
+    infeasible or cannot meet the output bounds; used to skip leaves that cannot win.
 
+    x: (S, m), r: (S, n); the leaves' closed boxes lower, upper: (K, m) or (S, K, m),
+    coef: (K, n, m) or (S, K, n, m), intercept: (K, n) or (S, K, n), feasible: (K,) or
+    (S, K). Returns (S, K).
 
-def lower_bound(p: LeafProblem, wts: Weights) -> jax.Array:
-    """A lower bound on J over the leaf (unbatched), +inf when the leaf is infeasible or
-    cannot meet the output bounds. Used to skip leaves that cannot win."""
-    gap = jnp.maximum(jnp.maximum(p.lower - p.x, p.x - p.upper), 0.0)
-    forced = jnp.sum(gap > wts.change_tol)
-    e_lo, e_hi = output_interval(p)
-    # Each output's square, bounded separately: max for q < 0, min for q > 0.
-    e_lo_c, e_hi_c = jnp.maximum(e_lo, p.e_lower), jnp.minimum(e_hi, p.e_upper)
-    reachable = jnp.all(e_lo_c <= e_hi_c)
-    sq_max = jnp.maximum(e_lo_c * e_lo_c, e_hi_c * e_hi_c)
-    sq_min = jnp.where((e_lo_c <= 0) & (e_hi_c >= 0), 0.0,
-                       jnp.minimum(e_lo_c * e_lo_c, e_hi_c * e_hi_c))
-    sq = jnp.where(wts.quadratic < 0, sq_max, sq_min)
-    bound = (jnp.sum(wts.feature * gap) + wts.quadratic * jnp.sum(wts.output * sq)
-             + wts.sparsity * forced)
-    return jnp.where(p.feasible & reachable, bound, jnp.inf)
+    With gap the distance from x to the box and t_j >= 0 the move beyond the box point
+    nearest x, J = base + sum_j w_j t_j + q sum_i v_i e_i^2 with base the cost of
+    reaching the box. Each e_i ranges over an exact interval. Target (q > 0): each e_i^2
+    is at least its minimum over that interval. Contrast (q < 0): |e_i| <= a_i +
+    sum_j |C_ij| t_j <= M_i (a_i = |e_i| at the nearest point), so e_i^2 <= M_i (a_i +
+    |C_i| t), a bound linear in t that is minimised coordinate by coordinate.
+    """
+    xs = x[:, None, :]                                                     # (S, 1, m)
+    rs = r[:, None, :]                                                     # (S, 1, n)
+    abs_coef = jnp.abs(coef)
+    gap = jnp.maximum(jnp.maximum(lower - xs, xs - upper), 0.0)            # (S, K, m)
+    moved = gap > wts.change_tol
+    base = jnp.sum(wts.feature * gap, axis=-1) + wts.sparsity * jnp.sum(moved, axis=-1)
+    mid, half = (lower + upper) / 2, (upper - lower) / 2
+    centre = jnp.sum(coef * mid[..., None, :], axis=-1) + intercept - rs    # (S, K, n)
+    radius = jnp.sum(abs_coef * half[..., None, :], axis=-1)
+    e_lo = jnp.maximum(centre - radius, cons.output_lower - rs)
+    e_hi = jnp.minimum(centre + radius, cons.output_upper - rs)
+    reachable = jnp.all(e_lo <= e_hi, axis=-1)
+    sq_max = jnp.maximum(e_lo * e_lo, e_hi * e_hi)
+    sq_min = jnp.where((e_lo <= 0) & (e_hi >= 0), 0.0, jnp.minimum(e_lo * e_lo, e_hi * e_hi))
+    if_convex = base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1)
+
+    near = jnp.clip(xs, lower, upper)
+    a = jnp.abs(jnp.sum(coef * near[..., None, :], axis=-1) + intercept - rs)
+    room = jnp.where(near == xs, jnp.maximum(upper - xs, xs - lower), upper - lower)
+    room = jnp.where(jnp.isfinite(room), room, 0.0)
+    peak = jnp.minimum(a + jnp.sum(abs_coef * room[..., None, :], axis=-1), jnp.sqrt(sq_max))
+    slope = wts.feature + wts.quadratic * jnp.sum((wts.output * peak)[..., None] * abs_coef, axis=-2)
+    if_concave = (base + wts.quadratic * jnp.sum(wts.output * peak * a, axis=-1)
+                  + jnp.sum(jnp.minimum(0.0, slope * room + wts.sparsity * ~moved), axis=-1))
+    bound = jnp.where(wts.quadratic < 0, if_concave, if_convex)
+    return jnp.where(feasible & reachable, bound, jnp.inf)
