@@ -310,12 +310,10 @@ def prepare_pendulum(config: dict, progress=None) -> Job:
 
     def figure(result, path):
         from lmtcfe_jax.viz.pendulum import plot_explanations
-        import matplotlib.pyplot as plt
-        fig = plot_explanations(result, view, num=figure_states, max_torque=MAX_TORQUE,
+        plot_explanations(result, view, num=figure_states, max_torque=MAX_TORQUE,
                                 title=f"Pendulum, view {view_name}, {c['mode']} mode: state (red) "
                                       f"and counterfactual (black); arcs: the policy's torque",
                                 path=path)
-        plt.close(fig)
 
     target_text = ("" if c["mode"] != "target" else
                    f", target {target.tolist()} N·m" if target is not None else

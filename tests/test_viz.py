@@ -20,8 +20,12 @@ def theta_result():
                          input_bounds=apps.pendulum_input_bounds(view, tree))
 
 
-def test_backend_is_agg():
-    assert matplotlib.get_backend().lower() == "agg"
+def test_figures_leave_pyplot_alone(theta_result, tmp_path):
+    before = matplotlib.get_backend()
+    view, result = theta_result
+    open_figures = plt.get_fignums()
+    vp.plot_explanations(result, view, num=2, path=tmp_path / "f.png")
+    assert plt.get_fignums() == open_figures and matplotlib.get_backend() == before
 
 
 def test_figure_grid_written_as_png(tmp_path, theta_result):
@@ -36,7 +40,6 @@ def test_figure_grid_written_as_png(tmp_path, theta_result):
         colours = {matplotlib.colors.to_hex(line.get_color()) for line in ax.lines}
         assert matplotlib.colors.to_hex(vp.STATE_COLOUR) in colours and "#000000" in colours
         assert "→" in ax.get_xlabel() and "N·m" in ax.get_xlabel()
-    plt.close(fig)
 
 
 def test_pick_states_spread_distinct(theta_result):

@@ -13,14 +13,12 @@ up as a rod of the wrong length (drawn dashed).
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
 
-matplotlib.use("Agg", force=False)
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from lmtcfe_jax.explain import Explanation, Status  # noqa: E402
+from lmtcfe_jax.explain import Explanation, Status
 
 STATE_COLOUR = "#d62728"
 CF_COLOUR = "black"
@@ -84,7 +82,7 @@ def draw_pendulum(ax, state_obs, cf_obs, torque, cf_torque, *, max_torque: float
     ax.set_ylim(-1.25, 1.25)
     ax.set_xticks([])
     ax.set_yticks([])
-    circle = plt.Circle((0, 0), 1.0, fill=False, ls=":", lw=0.7, color="0.6")
+    circle = Circle((0, 0), 1.0, fill=False, ls=":", lw=0.7, color="0.6")
     ax.add_patch(circle)
     for obs, colour, lw, r_arc, tq, z in (
             (cf_obs, CF_COLOUR, 2.0, CF_ARC_RADIUS, cf_torque, 3),
@@ -118,14 +116,15 @@ def plot_explanations(result: Explanation, view, indices=None, *, num: int = 6,
     """A grid of pendulum panels, one per explained state (``indices``, default
     :func:`pick_states`): the state and its counterfactual number ``rank``, each with the
     policy's torque (the black box's output; the tree's where no black box was given).
-    Writes a PNG to ``path`` when given. Returns the matplotlib Figure."""
+    Writes a PNG to ``path`` when given. Returns the matplotlib Figure, built without
+    pyplot (no GUI backend, nothing to close; savefig renders with Agg)."""
     if indices is None:
         indices = pick_states(result, view, num)
     indices = [int(i) for i in np.atleast_1d(indices)]
     cols = min(3, max(1, len(indices)))
     rows = max(1, -(-len(indices) // cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 4.0 * rows + 0.6), squeeze=False,
-                             layout="constrained")
+    fig = Figure(figsize=(3.4 * cols, 4.0 * rows + 0.6), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
     states = np.asarray(result.states)
     x_cf = np.asarray(result.x_cf[:, rank])
     y = np.asarray(result.reference_output)[:, 0]
@@ -152,8 +151,8 @@ def plot_explanations(result: Explanation, view, indices=None, *, num: int = 6,
                      f"({Status(int(np.asarray(result.status)[i])).name.lower()})"]
         draw_pendulum(ax, s_obs, c_obs, y[i], y_cf[i] if valid else None,
                       max_torque=max_torque, title=f"state {i}", text="\n".join(lines))
-    handles = [plt.Line2D([], [], color=STATE_COLOUR, lw=4, label="state, policy's torque there"),
-               plt.Line2D([], [], color=CF_COLOUR, lw=2, label="counterfactual, policy's torque there")]
+    handles = [Line2D([], [], color=STATE_COLOUR, lw=4, label="state, policy's torque there"),
+               Line2D([], [], color=CF_COLOUR, lw=2, label="counterfactual, policy's torque there")]
     fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8, frameon=False)
     fig.suptitle(title or "Pendulum: state (red) and counterfactual (black); arcs: torque "
                  f"(±{max_torque:g} N·m = ±{ARC_SPAN_DEG:.0f}°, counter-clockwise > 0)", fontsize=9)
