@@ -217,7 +217,7 @@ def _run(app, config: dict, progress: _Progress) -> int:
     ok = np.flatnonzero(np.asarray(result.status) == Status.OK)
     if c["examples"] and ok.size:
         print("explanations:")
-        pick = ok[np.unique(np.linspace(0, ok.size - 1, min(c["examples"], ok.size)).round().astype(int))]
+        pick = _example_states(np.asarray(result.states), ok, c["examples"])
         for i in pick:
             print("  " + describe(result, int(i), feature_names=job.feature_names,
                                   feature_units=job.feature_units,
@@ -235,6 +235,15 @@ def _run(app, config: dict, progress: _Progress) -> int:
             print(f"wrote {path}")
     progress.done()
     return 0
+
+
+def _example_states(states, ok, num: int):
+    """Up to ``num`` of the OK states, distinct (rounded to 2 decimals) and spread over
+    the first feature: on-policy states repeat (a balanced pendulum sits still)."""
+    _, first = np.unique(states[ok].round(2), axis=0, return_index=True)
+    distinct = ok[np.sort(first)]
+    distinct = distinct[np.argsort(states[distinct, 0], kind="stable")]
+    return distinct[np.unique(np.linspace(0, distinct.size - 1, min(num, distinct.size)).round().astype(int))]
 
 
 def write_results(out_dir: str, result, summary: dict, extra_arrays: dict | None = None) -> None:
