@@ -387,8 +387,10 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         return (keep(d, d_next), keep(pinned, pinned_next), keep(sign, sign_next),
                 keep(upper_active, upper_next), keep(lower_active, lower_next), finished)
 
-    state = (d, pinned, sign, upper_active, lower_active, jnp.zeros((), bool))
-    d, *_ = jax.lax.fori_loop(0, iterations, body, state)
+    state = (jnp.int32(0), d, pinned, sign, upper_active, lower_active, jnp.zeros((), bool))
+    # Warm starts usually need a few steps: stop as soon as the working set is optimal.
+    _, d, *_ = jax.lax.while_loop(lambda s: (s[0] < iterations) & ~s[-1],
+                                  lambda s: (s[0] + 1, *body(s[0], s[1:])), state)
     x_new = _snap(p, wts, d)
     start = jnp.clip(x_start, p.lower, p.upper)
     e_new, e_start = p.e0 + p.coef @ (x_new - p.x), p.e0 + p.coef @ (start - p.x)
