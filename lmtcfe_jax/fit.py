@@ -39,6 +39,7 @@ except ImportError:  # scikit-learn 1.5
 
 _BATCH = 8  # leaves whose children one compiled call computes
 _CHUNK = 1024  # rows per histogram step (cache-sized)
+_UNROLL_MAX_P = 12  # up to this many linear features + 1, unrolled elimination (compile time)
 
 
 class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
@@ -326,13 +327,57 @@ def _ridge_objective(rows, p, n, ridge):
     return J, count
 
 
+def _ridge_objective_loop(M, p, n, ridge):
+    """``_ridge_objective`` of M: (K, ...) as a loop over pivots on (p, p, ...) arrays: more
+    arithmetic (p³ instead of p³/6 per system) but a compile time that does not grow with
+    p, for many linear features."""
+    zz, zy, yy = _moment_layout(p, n)
+    order = np.r_[p - 1, np.arange(p - 1)]
+    count = M[zz[p - 1, p - 1]]
+    A = M[zz[np.ix_(order, order)]]  # (p, p, ...)
+    b = M[zy[order]]  # (p, n, ...)
+    J = M[yy].sum(axis=0)
+    extra = (1,) * (M.ndim - 1)
+    later = jnp.arange(p).reshape((p,) + extra)
+    reg = jnp.where(later == 0, 1e-9 * jnp.maximum(count, 1.0), ridge)  # (p, ...)
+    A = A + jnp.eye(p).reshape((p, p) + extra) * reg[:, None]
+    diag = jnp.diagonal(A, axis1=0, axis2=1)  # (..., p)
+
+    def step(j, carry):
+        A, b, J = carry
+        ra, rb = A[j], b[j]  # (p, ...), (n, ...)
+        piv = ra[j]
+        ok = piv > 1e-10 * jnp.moveaxis(diag, -1, 0)[j]
+        inv = jnp.where(ok, 1.0 / jnp.where(ok, piv, 1.0), 0.0)
+        J = J - inv * jnp.sum(rb * rb, axis=0)
+        f = jnp.where(later > j, ra * inv, 0.0)
+        return A - f[:, None] * ra[None, :], b - f[:, None] * rb[None], J
+
+    _, _, J = lax.fori_loop(0, p, step, (A, b, J))
+    return J, count
+
+
+def _objectives(M, p, n, ridge):
+    """Ridge objectives and counts of M: (B, 2, C, K, ms) -> each (B, 2, C, ms)."""
+    if p <= _UNROLL_MAX_P:
+        return _ridge_objective([M[:, :, :, k] for k in range(M.shape[3])], p, n, ridge)
+    # Cache-sized chunks of systems, each eliminated with its (p, p, chunk) arrays in cache.
+    K, shape = M.shape[3], M.shape[:3] + M.shape[4:]
+    Mt = jnp.moveaxis(M, 3, 0).reshape(K, -1)
+    size = Mt.shape[1]
+    chunk = 128
+    Mt = jnp.pad(Mt, ((0, 0), (0, -size % chunk))).reshape(K, -1, chunk)
+    J, count = lax.map(lambda m: _ridge_objective_loop(m, p, n, ridge), jnp.moveaxis(Mt, 1, 0))
+    return J.reshape(-1)[:size].reshape(shape), count.reshape(-1)[:size].reshape(shape)
+
+
 def _histogram(Z, Ys, bins, idx, seg, num_chunks, *, slots, num_bins, chunk):
     """Moments per bin of each split feature for ``slots`` disjoint row sets at once.
 
     Z: (N, p) with the intercept column, Ys: (N, n), bins: (N, ms); idx, seg: (R,) row
     numbers and their slot (``slots`` = padding, dropped), read in ``num_chunks`` chunks of
     ``chunk`` rows (a dynamic count: one program for every batch size). Returns
-    (slots, K, num_bins, ms) float64."""
+    (num_bins, slots, K, ms) float64."""
     ms = bins.shape[1]
     K = _moments(Z[:1], Ys[:1]).shape[1]
 
@@ -349,27 +394,30 @@ def _histogram(Z, Ys, bins, idx, seg, num_chunks, *, slots, num_bins, chunk):
     acc = jnp.zeros((ms, (slots + 1) * num_bins, K), Z.dtype)
     acc = lax.fori_loop(0, num_chunks, body, acc)
     acc = acc.reshape(ms, slots + 1, num_bins, K)[:, :slots]
-    return jnp.transpose(acc, (1, 3, 2, 0))
+    return jnp.transpose(acc, (2, 1, 3, 0))
 
 
 def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
-    """Best split of each node. H: (C, K, B, ms) bin moments; group_mask: (G, ms).
+    """Best split of each node. H: (B, C, K, ms) bin moments; group_mask: (G, ms).
 
     Returns gain (C,), split feature position (C,), threshold bin (C,), node objective
     (C,), node moments (C, K)."""
-    B = H.shape[2]
+    B = H.shape[0]
+    total = H.sum(axis=0)  # (C, K, ms), equal for every feature
 
-    def objectives(h):  # (K, B, ms) -> objectives and counts of left, right, node
-        cum = lax.associative_scan(jnp.add, h, axis=1)  # bins 0..t go left; t = B-1: all
-        M = lax.optimization_barrier(jnp.concatenate([cum, cum[:, -1:] - cum[:, :-1]], axis=1))
-        return _ridge_objective([M[k] for k in range(M.shape[0])], p, n, ridge)
-
-    J, count = lax.map(objectives, H)  # (C, 2B - 1, ms), the right sides last
-    q_left, q_right, q_node = J[:, :B - 1], J[:, B:], J[:, B - 1, 0]
-    c_left, c_right = count[:, :B - 1], count[:, B:]
-    total = H[:, :, :, 0].sum(axis=2)  # (C, K), equal for every feature
+    # Bins 0..b go left; at b = B - 1 the left side is the node. A scan over the leading
+    # axis is far faster on CPU than a cumulative sum along an inner one.
+    _, cum = lax.scan(lambda run, h: (run + h, run + h), jnp.zeros_like(total), H)
+    M = jnp.stack([cum, total - cum], axis=1)  # (B, 2, C, K, ms)
+    J, count = _objectives(M, p, n, ridge)
+    # Computed once: fused into each of its consumers below it would be recomputed.
+    J, count = lax.optimization_barrier((J, count))
+    q_left, q_right, q_node = J[:B - 1, 0], J[:B - 1, 1], J[B - 1, 0, :, 0]  # (T, C, ms), (C,)
+    c_left, c_right = count[:B - 1, 0], count[:B - 1, 1]
+    total = total[:, :, 0]
     sse = jnp.maximum(q_node, 0.0)
-    gain = q_node[:, None, None] - q_left - q_right  # (C, T, ms)
+    gain = jnp.moveaxis(q_node[:, None] - q_left - q_right, 0, 1)  # (C, T, ms)
+    c_left, c_right = jnp.moveaxis(c_left, 0, 1), jnp.moveaxis(c_right, 0, 1)
     valid = (c_left >= min_leaf) & (c_right >= min_leaf)
     gain = jnp.where(valid, gain, -jnp.inf)
     feat_bin = jnp.argmax(gain, axis=1)  # (C, ms)
@@ -390,19 +438,19 @@ def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
 def _expand(Z, Ys, bins, idx, seg, num_chunks, parent, has_parent, small_is_left, group_mask,
             ridge, min_leaf, fraction, *, p, n, slots, num_bins, chunk):
     """Children of ``slots`` splits at once: bin moments of each split's smaller child (rows
-    ``idx`` by slot ``seg``), the larger child's as the parent's (slots, K, B, ms) minus
+    ``idx`` by slot ``seg``), the larger child's as the parent's (B, slots, K, ms) minus
     those (zero where ``has_parent`` is false: the root is a "left child" of nothing), and
     the best split of every child. One compiled program per data size and shape.
 
-    Returns the children's bin moments (2 slots, K, B, ms), left and right child of slot i
+    Returns the children's bin moments (B, 2 slots, K, ms), left and right child of slot i
     at 2i and 2i + 1, and a (2 slots, 4 + K) float64 summary per child: gain, split feature
     position, threshold bin, node objective, node moments (one transfer)."""
     small = _histogram(Z, Ys, bins, idx, seg, num_chunks, slots=slots, num_bins=num_bins,
                        chunk=chunk)
-    large = jnp.where(has_parent[:, None, None, None], parent - small, 0.0)
-    is_left = small_is_left[:, None, None, None]
-    H = jnp.stack([jnp.where(is_left, small, large), jnp.where(is_left, large, small)], axis=1)
-    H = H.reshape(2 * slots, *H.shape[2:])
+    large = jnp.where(has_parent[:, None, None], parent - small, 0.0)
+    is_left = small_is_left[:, None, None]
+    H = jnp.stack([jnp.where(is_left, small, large), jnp.where(is_left, large, small)], axis=2)
+    H = H.reshape(H.shape[0], 2 * slots, *H.shape[3:])
     gain, feature, tbin, sse, total = _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction)
     summary = jnp.concatenate([jnp.stack([gain, feature.astype(gain.dtype),
                                           tbin.astype(gain.dtype), sse], axis=1), total], axis=1)
@@ -447,17 +495,17 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
         args = (jnp.asarray(group_mask), jnp.float64(ridge), jnp.float64(min_samples_leaf),
                 jnp.float64(group_gain_fraction))
         static = dict(p=p, n=n, slots=slots, num_bins=num_bins, chunk=chunk)
-        zero = np.zeros((K, num_bins, ms))
+        zero = np.zeros((num_bins, K, ms))
 
         def run(small_rows, parents, small_is_left):
-            """Children of len(small_rows) <= slots splits -> (2 slots, K, B, ms), summary."""
+            """Children of len(small_rows) <= slots splits -> (B, 2 slots, K, ms), summary."""
             at = 0
             for i, rows in enumerate(small_rows):
                 idx[at:at + len(rows)], seg[at:at + len(rows)] = rows, i
                 at += len(rows)
             end = -(-at // chunk) * chunk
             seg[at:end] = slots
-            parent = np.stack([parents[i] if i < len(parents) else zero for i in range(slots)])
+            parent = np.stack([parents[i] if i < len(parents) else zero for i in range(slots)], axis=1)
             flags = np.arange(slots) < len(parents)
             sil = np.zeros(slots, bool)
             sil[:len(small_is_left)] = small_is_left
@@ -481,7 +529,7 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
                 parts.append((rows_left, rows_right))
             H, summary = run(small_rows, parents, sils)
             for i, node in enumerate(nodes):
-                expanded[node] = [(H[2 * i + side], summary[2 * i + side], parts[i][side])
+                expanded[node] = [(H[:, 2 * i + side], summary[2 * i + side], parts[i][side])
                                   for side in (0, 1)]
 
         def add_node(H, summary, rows, depth):
@@ -497,7 +545,7 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
         rows = np.arange(num)
         H, summary = run([rows], [], [True])  # the root: the "left child" of nothing
         tolerance = 1e-12 * max(float(summary[0, 3]), 1e-300)
-        add_node(H[0], summary[0], rows, 0)
+        add_node(H[:, 0], summary[0], rows, 0)
         leaves = 1
         while heap and leaves < max_leaves:
             node = heap[0][1]
@@ -519,9 +567,12 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
 
 
 def _ridge_numpy(M, p, n, ridge):
-    """Leaf models from moments, float64: M (N, K) -> w (N, p, n), intercept unpenalised."""
+    """Leaf models from moments, float64: M (N, K) -> w (N, p, n), intercept unpenalised.
+
+    The minimum-norm solution where a node's features are collinear or constant (possible
+    with ``ridge=0``): directions below 1e-10 of the largest eigenvalue get no weight."""
     zz, zy, _ = _moment_layout(p, n)
     A, b = M[:, zz], M[:, zy]
     reg = np.where(np.arange(p) == p - 1, 1e-9 * np.maximum(A[:, -1:, -1], 1.0), ridge)  # (N, p)
     A = A + reg[:, :, None] * np.eye(p)
-    return np.linalg.solve(A, b)
+    return np.linalg.pinv(A, rcond=1e-10, hermitian=True) @ b

@@ -120,6 +120,78 @@ def test_output_weights_change_what_is_split():
         assert model.feature_[0] == feature
 
 
+def _reference_tree(X, Y, max_leaves, n_thresholds, min_leaf, ridge):
+    """Best-first growth one split at a time with float64 numpy solves: per node, the
+    (feature, threshold) of largest decrease of the ridge objective, as the fit defines it."""
+    import heapq
+    from lmtcfe_jax.fit import _quantile_cuts
+    Z = np.c_[(X - X.mean(0)) / X.std(0), np.ones(len(X))]
+    Ys = (Y - Y.mean(0)) / Y.std(0)
+    cuts = _quantile_cuts(X, n_thresholds)
+
+    def objective(rows):
+        z, y = Z[rows], Ys[rows]
+        reg = np.r_[np.full(Z.shape[1] - 1, ridge), 1e-9 * max(len(rows), 1)]
+        b = z.T @ y
+        return (y ** 2).sum() - (b * np.linalg.solve(z.T @ z + np.diag(reg), b)).sum()
+
+    def best(rows):
+        out = (-np.inf, None, None)
+        for f in range(X.shape[1]):
+            for t in cuts[f][np.isfinite(cuts[f])]:
+                go = X[rows, f] <= t
+                if go.sum() >= min_leaf and (~go).sum() >= min_leaf:
+                    gain = objective(rows) - objective(rows[go]) - objective(rows[~go])
+                    if gain > out[0]:
+                        out = (gain, f, t)
+        return out
+
+    nodes, heap = [np.arange(len(X))], []
+    feature, threshold = [-2], [-2.0]
+    gain, f, t = best(nodes[0])
+    heapq.heappush(heap, (-gain, 0, f, t))
+    leaves = 1
+    while heap and leaves < max_leaves:
+        _, node, f, t = heapq.heappop(heap)
+        feature[node], threshold[node] = f, t
+        rows = nodes[node]
+        for child in (rows[X[rows, f] <= t], rows[X[rows, f] > t]):
+            nodes.append(child)
+            feature.append(-2), threshold.append(-2.0)
+            if len(child) >= 2 * min_leaf:
+                gain, cf, ct = best(child)
+                if np.isfinite(gain) and gain > 0:
+                    heapq.heappush(heap, (-gain, len(nodes) - 1, cf, ct))
+        leaves += 1
+    return np.array(feature), np.array(threshold)
+
+
+def test_matches_one_split_at_a_time_float64_reference():
+    # Several leaves' children are computed per call, speculatively; the tree must be the
+    # one that splitting the best leaf one at a time gives.
+    rng = np.random.default_rng(8)
+    X = rng.uniform(-1, 1, size=(1500, 3))
+    Y = np.stack([np.sin(3 * X[:, 0]) + X[:, 1] * X[:, 2], np.abs(X[:, 1]) - X[:, 0] ** 2], axis=1)
+    Y += 0.01 * rng.normal(size=Y.shape)
+    model = LinearModelTreeRegressor(max_leaves=23, n_thresholds=12, min_samples_leaf=15).fit(X, Y)
+    feature, threshold = _reference_tree(X, Y, 23, 12, 15, 1e-6)
+    np.testing.assert_array_equal(model.feature_, feature)
+    np.testing.assert_array_equal(model.threshold_, threshold)
+
+
+def test_collinear_and_constant_features_without_ridge():
+    rng = np.random.default_rng(9)
+    x = rng.uniform(-1, 1, size=(2000, 2))
+    X = np.c_[x, 2 * x[:, 0] - x[:, 1], np.full(len(x), 3.0)]  # collinear, constant columns
+    t = np.quantile(x[:, 0], 16 / 33, method="inverted_cdf")  # a candidate threshold
+    y = np.where(x[:, 0] <= t, 1 + x[:, 1], 4 - 2 * x[:, 0])
+    model = LinearModelTreeRegressor(max_leaves=2, ridge=0.0, n_thresholds=32).fit(X, y)
+    assert model.feature_[0] == 0 and model.threshold_[0] == t
+    assert np.isfinite(model.coef_).all() and np.all(model.coef_[:, :, 3] == 0)
+    assert np.abs(model.coef_).max() < 10  # the minimum-norm solution, not a blow-up
+    assert model.score(X, y) > 1 - 1e-9
+
+
 @pytest.mark.parametrize("bad, match", [
     ("nan_x", "NaN"), ("nan_y", "NaN"), ("lengths", "inconsistent numbers of samples"),
     ("few", "fewer than min_samples_leaf=50"), ("weights", "output_weights must be 2 positive"),
