@@ -167,8 +167,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             raise ValueError(f"expected target of shape ({n},) or ({B}, {n}), got {target.shape}")
     elif target is not None:
         raise ValueError("target is only used in target mode; pass mode='target'")
-    if feasibility is not None and not (hasattr(feasibility, "project") and hasattr(feasibility, "residual")):
-        raise TypeError(f"expected feasibility to have project() and residual(), got {type(feasibility).__name__}")
+    if feasibility is not None and not all(hasattr(feasibility, a) for a in ("project", "residual", "tighten")):
+        raise TypeError(f"expected feasibility to have project(), residual() and tighten(), got {type(feasibility).__name__}")
     if black_box is not None and not callable(black_box):
         raise TypeError(f"expected black_box to be a callable (B, m) -> (B, n), got {type(black_box).__name__}")
 
@@ -287,6 +287,9 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
     problems = jax.vmap(per_leaf, (None, 0, 0, 0, None))
     boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
     lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
+    if feasibility is not None:
+        lower, upper = feasibility.tighten(lower, upper)
+        feasible = feasible & jnp.all(lower <= upper, axis=-1)
     if cand.shape[1] == tree.num_leaves:  # all leaves, in order: no per-state copies
         coef, intercept = tree.coef, tree.intercept
     else:
@@ -307,6 +310,10 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
         neg_bound, pos = jax.lax.top_k(-remaining, P)                 # (S, P)
         leaves = jnp.take_along_axis(cand, pos, axis=1)
         sub: LeafProblem = problems(tree, leaves, x, r, cons)
+        if feasibility is not None:
+            tight_lower, tight_upper = feasibility.tighten(sub.lower, sub.upper)
+            sub = sub._replace(lower=tight_lower, upper=tight_upper,
+                               feasible=sub.feasible & jnp.all(tight_lower <= tight_upper, axis=-1))
         x_new = solve(sub, wts, curvature[leaves])
         if feasibility is not None:
             ok_feasible = jnp.all(jnp.isfinite(x_new), axis=-1) & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)

@@ -38,6 +38,7 @@ class SolverOptions(NamedTuple):
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
     active_set_iterations: int = 16  # exact active-set steps after proximal gradient (target)
     max_subset_dim: int = 4        # target mode with L0: enumerate supports up to this m
+    projected_iterations: int = 20  # steps with a feasibility projection (200 gave the same J)
 
 
 def _vertex_choices(p: LeafProblem, wts: Weights):
@@ -234,7 +235,7 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
     lipschitz = (2 * jnp.abs(wts.quadratic) + rho) * curvature + 1e-12
     step = 1.0 / lipschitz
     rounds = opts.lagrangian_rounds if output_bounded else 1
-    per_round = opts.iterations
+    per_round = opts.iterations if feasibility is None else opts.projected_iterations
     accelerate = (wts.quadratic > 0) & (not sparse) & (feasibility is None)
     project = ((lambda d: feasibility.project(p.x + d, p.lower, p.upper) - p.x)
                if feasibility is not None else (lambda d: d))

@@ -73,3 +73,21 @@ def test_bad_feasibility_object_is_named():
     tree = fit_tree(lambda x: x[:, :1], 2, 4, num_samples=500)
     with pytest.raises(TypeError, match="feasibility to have project"):
         explain(tree, np.zeros((2, 2)), feasibility=object())
+
+
+def test_tightened_box_is_the_bounding_box_of_the_arc():
+    rng = np.random.default_rng(3)
+    circle = UnitCircle(0, 1)
+    corners = rng.uniform(-1.3, 1.3, (200, 2, 3))
+    lower, upper = corners.min(1).astype(np.float32), corners.max(1).astype(np.float32)
+    tight_lower, tight_upper = (np.asarray(a) for a in jax.jit(circle.tighten)(lower, upper))
+    t = np.linspace(-np.pi, np.pi, 100_000)
+    arc = np.c_[np.cos(t), np.sin(t)]
+    for i in range(len(lower)):
+        inside = np.all((arc >= lower[i, :2]) & (arc <= upper[i, :2]), axis=1)
+        if not inside.any():
+            assert np.all(tight_lower[i, :2] > tight_upper[i, :2])
+            continue
+        np.testing.assert_allclose(tight_lower[i, :2], arc[inside].min(0), atol=1e-3)
+        np.testing.assert_allclose(tight_upper[i, :2], arc[inside].max(0), atol=1e-3)
+        np.testing.assert_array_equal(tight_lower[i, 2], lower[i, 2])
