@@ -4,16 +4,23 @@ Every candidate split of a node is scored at once: the node's samples are binned
 feature (``n_thresholds`` quantile cut points, fixed for the whole fit), each bin holds the
 moments of ``z = [x_linear, 1]`` and ``y`` (``sum z zᵀ``, ``sum z yᵀ``, ``sum y²``), and
 cumulative sums over the bins give the moments of the left and right side of every
-threshold. Each side's ridge solution and squared error follow in closed form from a
-``p × p`` solve (``p`` = linear features + 1), so the cost of a node is one pass over its
-samples plus ``2 · features · thresholds`` tiny solves, whatever the number of thresholds.
+threshold. Each side's ridge objective follows in closed form from a ``p × p`` symmetric
+elimination (``p`` = linear features + 1), so the cost of a node is one pass over its
+samples plus ``2 · features · thresholds`` tiny eliminations, whatever the number of
+thresholds.
 
 The moments are accumulated in float64 (features and outputs are standardised first), so
-the squared errors, which are differences of large sums, keep their precision deep in the
-tree. Only the smaller child of a split is binned; the larger child's moments are the
-parent's minus the smaller's. Arrays passed to the compiled programs are padded to a
-power-of-two number of samples, so a whole fit compiles a handful of programs, not one per
-node.
+the objectives, which are differences of large sums, keep their precision deep in the tree.
+Only the smaller child of a split is binned; the larger child's moments are the parent's
+minus the smaller's.
+
+One compiled program does the work of a batch of splits (``_expand``): the histograms of up
+to ``_BATCH`` smaller children, in a loop over fixed-size chunks of rows whose count is a
+run-time value, and the best split of each of their children. Its shapes depend only on the
+data size (padded to a few buckets), the feature and output counts and ``n_thresholds``, so
+a fit compiles once, and refits on data of similar size compile nothing. Growth stays
+exactly best-first: the batch is the best open leaves, computed ahead of when they are
+split, and children of leaves that never get split are dropped.
 """
 
 from __future__ import annotations
@@ -47,8 +54,10 @@ class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
 
     Each leaf holds one ridge-regularised linear model of all outputs (the intercept is not
     regularised). Growth repeatedly splits the leaf whose best split lowers the total
-    weighted squared error most, and stops at ``max_leaves`` leaves, when no leaf can split
-    within ``max_depth`` and ``min_samples_leaf``, or when no split lowers the error.
+    weighted squared error most (exactly: the ridge objective, squared error plus the
+    leaves' ``ridge`` penalties, which the leaf models minimise), and stops at
+    ``max_leaves`` leaves, when no leaf can split within ``max_depth`` and
+    ``min_samples_leaf``, or when no split lowers the error.
     Candidate thresholds of each feature are its ``n_thresholds`` quantiles over the whole
     training data; a sample goes left iff ``x[feature] <= threshold``.
 
@@ -458,12 +467,10 @@ def _expand(Z, Ys, bins, idx, seg, num_chunks, parent, has_parent, small_is_left
 
 
 def _bucket(size):
-    """The padded size for ``size`` rows: 4096 · 1.5^k or 4096 · 2^k, so that data of
-    nearby sizes (refits on growing data) share compiled programs."""
-    out = 4096
-    while out < size:
-        out = out * 3 // 2 if (out & (out - 1)) == 0 else out * 4 // 3
-    return out
+    """The padded data size for ``size`` rows: a power of two, at least 4096. Only the
+    rows of each batch are read, so padding costs memory, not time, and data of nearby
+    sizes (refits on growing data) share compiled programs."""
+    return max(4096, 1 << (int(size) - 1).bit_length())
 
 
 def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_leaf, ridge,
