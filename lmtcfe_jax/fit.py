@@ -444,18 +444,22 @@ def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
 
 
 @functools.partial(jax.jit, static_argnames=("p", "n", "slots", "num_bins", "chunk"))
-def _expand(Z, Ys, bins, idx, seg, num_chunks, parent, has_parent, small_is_left, group_mask,
-            ridge, min_leaf, fraction, *, p, n, slots, num_bins, chunk):
+def _expand(Z, Ys, bins, idx, seg, num_chunks, sources, columns, has_parent, small_is_left,
+            group_mask, ridge, min_leaf, fraction, *, p, n, slots, num_bins, chunk):
     """Children of ``slots`` splits at once: bin moments of each split's smaller child (rows
-    ``idx`` by slot ``seg``), the larger child's as the parent's (B, slots, K, ms) minus
-    those (zero where ``has_parent`` is false: the root is a "left child" of nothing), and
-    the best split of every child. One compiled program per data size and shape.
+    ``idx`` by slot ``seg``), the larger child's as the parent's minus those (zero where
+    ``has_parent`` is false: the root is a "left child" of nothing), and the best split of
+    every child. The parent of slot i is ``sources[i][:, columns[i]]``: a child in the
+    output of an earlier call, read where it lies (no host round trip). One compiled
+    program per data size and shape.
 
     Returns the children's bin moments (B, 2 slots, K, ms), left and right child of slot i
     at 2i and 2i + 1, and a (2 slots, 4 + K) float64 summary per child: gain, split feature
     position, threshold bin, node objective, node moments (one transfer)."""
     small = _histogram(Z, Ys, bins, idx, seg, num_chunks, slots=slots, num_bins=num_bins,
                        chunk=chunk)
+    parent = jnp.stack([lax.dynamic_index_in_dim(src, columns[i], axis=1, keepdims=False)
+                        for i, src in enumerate(sources)], axis=1)  # (B, slots, K, ms)
     large = jnp.where(has_parent[:, None, None], parent - small, 0.0)
     is_left = small_is_left[:, None, None]
     H = jnp.stack([jnp.where(is_left, small, large), jnp.where(is_left, large, small)], axis=2)
@@ -502,7 +506,7 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
         args = (jnp.asarray(group_mask), jnp.float64(ridge), jnp.float64(min_samples_leaf),
                 jnp.float64(group_gain_fraction))
         static = dict(p=p, n=n, slots=slots, num_bins=num_bins, chunk=chunk)
-        zero = np.zeros((num_bins, K, ms))
+        zero = jnp.zeros((num_bins, 2 * slots, K, ms))  # the parent of nothing
 
         def run(small_rows, parents, small_is_left):
             """Children of len(small_rows) <= slots splits -> (B, 2 slots, K, ms), summary."""
@@ -512,13 +516,15 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
                 at += len(rows)
             end = -(-at // chunk) * chunk
             seg[at:end] = slots
-            parent = np.stack([parents[i] if i < len(parents) else zero for i in range(slots)], axis=1)
+            sources = tuple(parents[i][0] if i < len(parents) else zero for i in range(slots))
+            columns = np.array([parents[i][1] if i < len(parents) else 0 for i in range(slots)],
+                               np.int32)
             flags = np.arange(slots) < len(parents)
             sil = np.zeros(slots, bool)
             sil[:len(small_is_left)] = small_is_left
-            H, summary = _expand(*data, idx, seg, np.int32(end // chunk), parent, flags, sil,
-                                 *args, **static)
-            H, summary = np.asarray(H), np.asarray(summary)  # waits: idx, seg may be aliased
+            H, summary = _expand(*data, idx, seg, np.int32(end // chunk), sources, columns, flags,
+                                 sil, *args, **static)
+            summary = np.asarray(summary)  # waits for the call: idx, seg may be aliased
             seg[:end] = slots
             return H, summary
 
@@ -536,7 +542,7 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
                 parts.append((rows_left, rows_right))
             H, summary = run(small_rows, parents, sils)
             for i, node in enumerate(nodes):
-                expanded[node] = [(H[:, 2 * i + side], summary[2 * i + side], parts[i][side])
+                expanded[node] = [((H, 2 * i + side), summary[2 * i + side], parts[i][side])
                                   for side in (0, 1)]
 
         def add_node(H, summary, rows, depth):
@@ -552,7 +558,7 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
         rows = np.arange(num)
         H, summary = run([rows], [], [True])  # the root: the "left child" of nothing
         tolerance = 1e-12 * max(float(summary[0, 3]), 1e-300)
-        add_node(H[:, 0], summary[0], rows, 0)
+        add_node((H, 0), summary[0], rows, 0)
         leaves = 1
         while heap and leaves < max_leaves:
             node = heap[0][1]
