@@ -11,7 +11,8 @@ wall clock (the config's; --max-minutes), with the weights of that evaluation.
 Writes lmtcfe_jax/policies/docking/policy.npz (flat arrays + JSON description, no pickle),
 training.json (settings, time, eval history) and evaluation.json (success rate, collision
 rate, final distance of the deterministic policy over ``evaluation.episodes`` episodes from
-the start distribution, next to a random policy's from the same starts).
+the start distribution, next to a random policy's from the same starts; and whether the
+policy stays docked when docking does not end the episode).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import yaml
 
@@ -51,6 +53,37 @@ def summarise(r: dict) -> dict:
         "mean_final_heading_error_deg": float(np.degrees(r["final_heading_error"]).mean()),
         "mean_final_speed_m_s": float(r["final_speed"].mean()),
         "mean_steps_to_dock": float(r["steps"][docked].mean()) if docked.any() else None,
+    }
+
+
+def hold_check(env, policy, key, episodes: int, steps: int) -> dict:
+    """The same starts with docking *not* ending the episode: does the policy stay docked?
+    Runs ``steps`` steps regardless of docking or collision."""
+    @jax.jit
+    def run(key):
+        s = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+        def body(c, _):
+            s, hit = c
+            n = jax.vmap(env.step_command)(s, policy(s.obs))
+            docked, col = jax.vmap(env.status)(n.pipeline_state)
+            return (n, jnp.maximum(hit, col)), docked
+
+        (s, hit), docked = jax.lax.scan(body, (s, jnp.zeros(episodes)), None, length=steps)
+        d, psi, _ = jax.vmap(env.berth_error)(s.pipeline_state.eta)
+        return d, psi, hit, docked, s.pipeline_state.nu
+
+    d, psi, hit, docked, nu = map(np.asarray, run(key))
+    tol = env.success_tol
+    return {
+        "episodes": episodes, "seconds": steps * env.dt,
+        "docked_at_end_rate": float(docked[-1].mean()),
+        "within_position_heading_tolerance_at_end_rate": float(
+            ((d <= tol["distance"]) & (np.abs(psi) <= tol["heading"])).mean()),
+        "docked_fraction_of_last_quarter": float(docked[-steps // 4:].mean()),
+        "ever_collided_rate": float(hit.mean()),
+        "mean_final_distance_m": float(d.mean()),
+        "mean_final_speed_m_s": float(np.linalg.norm(nu[:, :2], axis=1).mean()),
     }
 
 
@@ -84,6 +117,8 @@ def evaluate(out: Path, cfg: dict) -> dict:
         },
         "rollout_seconds_including_compile": round(seconds, 2),
     }
+    record["hold_without_termination"] = hold_check(env, policy, key, int(ev["episodes"]),
+                                                    int(cfg["episode_length"]))
     with open(out / "evaluation.json", "w") as fh:
         json.dump(record, fh, indent=1)
     for name in ("trained", "random"):
@@ -91,6 +126,10 @@ def evaluate(out: Path, cfg: dict) -> dict:
         print(f"{name:>8}: success {s['success_rate']:.1%}  collision {s['collision_rate']:.1%}  "
               f"timeout {s['timeout_rate']:.1%}  mean final distance {s['mean_final_distance_m']:.2f} m  "
               f"({s['episodes']} episodes)", flush=True)
+    h = record["hold_without_termination"]
+    print(f"    hold: docking not ending the episode, docked after {h['seconds']:.0f} s in "
+          f"{h['docked_at_end_rate']:.1%} of the episodes (ever collided {h['ever_collided_rate']:.1%})",
+          flush=True)
     return record
 
 
