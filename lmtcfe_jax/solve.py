@@ -32,7 +32,7 @@ class SolverOptions(NamedTuple):
 
     max_enumeration_dim: int = 6   # enumerate 3^m vertices up to this m
     search_sweeps: int = 4         # coordinate sweeps of vertex_search
-    iterations: int = 50           # proximal-gradient steps (per multiplier round with output bounds)
+    iterations: int = 20           # proximal-gradient steps (per multiplier round with output bounds)
     lagrangian_rounds: int = 3     # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
