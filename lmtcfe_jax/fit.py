@@ -406,12 +406,11 @@ def _histogram(Z, Ys, bins, idx, seg, num_chunks, *, slots, num_bins, chunk):
     return jnp.transpose(acc, (2, 1, 3, 0))
 
 
-def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
-    """Best split of each node. H: (B, C, K, ms) bin moments; group_mask: (G, ms).
+def _split_objectives(H, p, n, ridge):
+    """Objectives of both sides of every threshold. H: (B, C, K, ms) bin moments.
 
-    Returns gain (C,), split feature position (C,), threshold bin (C,), node objective
-    (C,), node moments (C, K)."""
-    B = H.shape[0]
+    Returns J, count: (B, 2, C, ms) of the left (0) and right (1) side of the split after
+    bin b (at b = B - 1 the left side is the whole node), and the node moments (C, K)."""
     total = H.sum(axis=0)  # (C, K, ms), equal for every feature
 
     # Bins 0..b go left; at b = B - 1 the left side is the node. A scan over the leading
@@ -419,11 +418,19 @@ def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
     _, cum = lax.scan(lambda run, h: (run + h, run + h), jnp.zeros_like(total), H)
     M = jnp.stack([cum, total - cum], axis=1)  # (B, 2, C, K, ms)
     J, count = _objectives(M, p, n, ridge)
-    # Computed once: fused into each of its consumers below it would be recomputed.
-    J, count = lax.optimization_barrier((J, count))
+    return J, count, total[:, :, 0]
+
+
+@jax.jit
+def _best_splits(J, count, total, group_mask, min_leaf, fraction):
+    """Best split of each node from ``_split_objectives``; group_mask: (G, ms).
+
+    Returns a (C, 4 + K) float64 summary per node: gain, split feature position,
+    threshold bin, node objective, node moments. A program apart from ``_expand``: XLA
+    compiles the two far faster than their composition."""
+    B = J.shape[0]
     q_left, q_right, q_node = J[:B - 1, 0], J[:B - 1, 1], J[B - 1, 0, :, 0]  # (T, C, ms), (C,)
     c_left, c_right = count[:B - 1, 0], count[:B - 1, 1]
-    total = total[:, :, 0]
     sse = jnp.maximum(q_node, 0.0)
     gain = jnp.moveaxis(q_node[:, None] - q_left - q_right, 0, 1)  # (C, T, ms)
     c_left, c_right = jnp.moveaxis(c_left, 0, 1), jnp.moveaxis(c_right, 0, 1)
@@ -440,12 +447,13 @@ def _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction):
     feature = jnp.argmax(allowed, axis=1)
     best_bin = jnp.take_along_axis(feat_bin, feature[:, None], axis=1)[:, 0]
     best_gain = jnp.max(allowed, axis=1)
-    return best_gain, feature, best_bin, sse, total
+    return jnp.concatenate([jnp.stack([best_gain, feature.astype(J.dtype),
+                                       best_bin.astype(J.dtype), sse], axis=1), total], axis=1)
 
 
 @functools.partial(jax.jit, static_argnames=("p", "n", "slots", "num_bins", "chunk"))
 def _expand(Z, Ys, bins, idx, seg, num_chunks, sources, columns, has_parent, small_is_left,
-            group_mask, ridge, min_leaf, fraction, *, p, n, slots, num_bins, chunk):
+            ridge, *, p, n, slots, num_bins, chunk):
     """Children of ``slots`` splits at once: bin moments of each split's smaller child (rows
     ``idx`` by slot ``seg``), the larger child's as the parent's minus those (zero where
     ``has_parent`` is false: the root is a "left child" of nothing), and the best split of
@@ -454,8 +462,7 @@ def _expand(Z, Ys, bins, idx, seg, num_chunks, sources, columns, has_parent, sma
     program per data size and shape.
 
     Returns the children's bin moments (B, 2 slots, K, ms), left and right child of slot i
-    at 2i and 2i + 1, and a (2 slots, 4 + K) float64 summary per child: gain, split feature
-    position, threshold bin, node objective, node moments (one transfer)."""
+    at 2i and 2i + 1, and their ``_split_objectives``."""
     small = _histogram(Z, Ys, bins, idx, seg, num_chunks, slots=slots, num_bins=num_bins,
                        chunk=chunk)
     parent = jnp.stack([lax.dynamic_index_in_dim(src, columns[i], axis=1, keepdims=False)
@@ -464,10 +471,7 @@ def _expand(Z, Ys, bins, idx, seg, num_chunks, sources, columns, has_parent, sma
     is_left = small_is_left[:, None, None]
     H = jnp.stack([jnp.where(is_left, small, large), jnp.where(is_left, large, small)], axis=2)
     H = H.reshape(H.shape[0], 2 * slots, *H.shape[3:])
-    gain, feature, tbin, sse, total = _best_splits(H, group_mask, p, n, ridge, min_leaf, fraction)
-    summary = jnp.concatenate([jnp.stack([gain, feature.astype(gain.dtype),
-                                          tbin.astype(gain.dtype), sse], axis=1), total], axis=1)
-    return H, summary
+    return (H,) + _split_objectives(H, p, n, ridge)
 
 
 def _bucket(size):
@@ -503,8 +507,9 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
     with jax.enable_x64(True):
         pad = lambda a: np.concatenate([a, np.zeros((size - num,) + a.shape[1:], a.dtype)])
         data = [jnp.asarray(pad(Z)), jnp.asarray(pad(Ys)), jnp.asarray(pad(bins))]
-        args = (jnp.asarray(group_mask), jnp.float64(ridge), jnp.float64(min_samples_leaf),
-                jnp.float64(group_gain_fraction))
+        ridge = jnp.float64(ridge)
+        choose = (jnp.asarray(group_mask), jnp.float64(min_samples_leaf),
+                  jnp.float64(group_gain_fraction))
         static = dict(p=p, n=n, slots=slots, num_bins=num_bins, chunk=chunk)
         zero = jnp.zeros((num_bins, 2 * slots, K, ms))  # the parent of nothing
 
@@ -522,9 +527,10 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
             flags = np.arange(slots) < len(parents)
             sil = np.zeros(slots, bool)
             sil[:len(small_is_left)] = small_is_left
-            H, summary = _expand(*data, idx, seg, np.int32(end // chunk), sources, columns, flags,
-                                 sil, *args, **static)
-            summary = np.asarray(summary)  # waits for the call: idx, seg may be aliased
+            H, J, count, total = _expand(*data, idx, seg, np.int32(end // chunk), sources,
+                                         columns, flags, sil, ridge, **static)
+            summary = np.asarray(_best_splits(J, count, total, *choose))  # waits for both
+            # calls: idx, seg may be aliased
             seg[:end] = slots
             return H, summary
 
