@@ -153,7 +153,7 @@ def test_docking_view():
     assert v is views.get("docking", "obs") and views.names("docking") == ["obs"]
     assert v.feature_names == ENV.observation_names and v.feature_units == dk.OBSERVATION_UNITS
     assert views.get("pendulum").name == "xy"
-    s = jax.vmap(ENV.reset)(jax.random.split(jax.random.PRNGKey(2), 500))
+    s = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.PRNGKey(2), 500))
     obs = np.asarray(s.obs)
     np.testing.assert_array_equal(np.asarray(v.from_observation(obs)), obs)
     assert np.all(obs >= v.lower) and np.all(obs <= v.upper)

@@ -18,7 +18,7 @@ SCALE = np.array([14.0, 25.0, np.pi / 2, 25.0, np.pi / 2], np.float32)
 
 
 def _observations(n=512, seed=0):
-    s = jax.vmap(envs.make("docking").reset)(jax.random.split(jax.random.PRNGKey(seed), n))
+    s = jax.jit(jax.vmap(envs.make("docking").reset))(jax.random.split(jax.random.PRNGKey(seed), n))
     obs = np.array(s.obs)
     rng = np.random.default_rng(seed)
     obs[:, 5:] += rng.normal(0, [0.3, 0.1, 0.1], (n, 3))  # some motion
