@@ -13,6 +13,7 @@ is recorded), and compile_s = first fit - that minimum.
 
   python benchmarks/fit_lmt.py                    # everything, linear-tree included
   python benchmarks/fit_lmt.py --skip-linear-tree # reuse linear-tree figures from the JSON
+  python benchmarks/fit_lmt.py --linear-tree-cases 3x1  # rerun linear-tree on 3x1 only
   python benchmarks/fit_lmt.py --linear-tree-only # measure and record linear-tree only
 """
 
@@ -55,7 +56,7 @@ def fit_linear_tree(X, Y, Xt, Yt, max_depth, min_samples_leaf):
     wall = time.perf_counter() - t
     pred = model.predict(Xt).reshape(len(Xt), -1)
     return {"wall_s": wall, "leaves": len(model._leaves), "r2": r2_score(Yt, pred),
-            "load_avg_1min_at_end": os.getloadavg()[0],
+            "load_avg_1min_at_end": os.getloadavg()[0], "rerun": True,
             "settings": {"base_estimator": "LinearRegression()", "max_depth": max_depth,
                          "min_samples_leaf": min_samples_leaf, "max_bins": model.max_bins}}
 
@@ -81,6 +82,8 @@ def fit_ours(X, Y, Xt, Yt, leaves, repeats, **params):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--linear-tree-cases", nargs="*", default=None,
+                        help="rerun linear-tree on these cases only, reuse the rest from " + RESULTS)
     parser.add_argument("--skip-linear-tree", action="store_true",
                         help="reuse the linear-tree figures recorded in " + RESULTS)
     parser.add_argument("--linear-tree-only", action="store_true",
@@ -89,6 +92,8 @@ def main():
     args = parser.parse_args()
     previous = {}
     if args.skip_linear_tree:
+        args.linear_tree_cases = []
+    if args.linear_tree_cases is not None:
         with open(RESULTS) as fh:
             previous = json.load(fh)
     cases = {"3x1": dict(max_depth=8, min_samples_leaf=20),
@@ -98,7 +103,7 @@ def main():
     for name, lt_settings in cases.items():
         X, Y = synthetic(name, NUM_TRAIN, 0)
         Xt, Yt = synthetic(name, NUM_TEST, 1)
-        if args.skip_linear_tree:
+        if args.linear_tree_cases is not None and name not in args.linear_tree_cases:
             lt = {**previous["cases"][name]["linear_tree"], "rerun": False}
         else:
             lt = fit_linear_tree(X, Y, Xt, Yt, **lt_settings)
