@@ -67,3 +67,32 @@ ppo:                         # keyword arguments of brax.training.agents.ppo.tra
 evaluation:
   episodes: 500              # from the start distribution; same starts for the random policy
   seed: 12345
+surrogate:                   # scripts/fit_docking_surrogate.py (lmtcfe_jax/policies/docking/surrogate.npz)
+  max_leaves: 312
+  seed: 0
+  rounds: 2                  # refinement rounds (states where the tree is worst)
+  samples_per_round: 40000   # on-policy observations (episodes up to docking or collision)
+  holdout: 20000
+  estimator:                 # LinearModelTreeRegressor keyword arguments
+    feature_groups: [[0, 1, 2], [3, 4], [5, 6, 7]]   # berth pose, obstacle, velocities
+    min_samples_leaf: 50
+explain:                     # `lmtcfe explain docking [--config configs/docking.yaml]`: the embedded defaults
+  states: 10000              # on-policy observations explained in one call
+  mode: contrast             # contrast | target
+  target: null               # 5 commands (N, N, rad, N, rad); null: each state's own command
+  target_action: 1           # ... with this action shifted (0 F_bow, 1 F_port, 2 alpha_port, 3 F_stbd, 4 alpha_stbd)
+  target_shift: 10.0         # ... by this much in its unit (minus it where plus leaves the thruster's range)
+  target_tolerance: 0.1      # target met: within this many output scales in every output
+  immutable_obstacle: false  # true: d_obs and psi_obs may not change
+  output_bounds: null        # 'actuators': the surrogate's outputs at x_cf within the thrusters' limits (much slower)
+  num_explanations: 1
+  candidates: all            # 'all' or a number of leaves
+  alpha: 1.0
+  beta: 1.0
+  sparsity: 0.0
+  seed: 0
+  policy: null               # policy file; null: the shipped one
+  surrogate: null            # tree file (FlatTree.save); null: the shipped one
+  examples: 3                # explanations printed as tables
+  figure_states: 4           # harbour panels in figure.png (0: no figure)
+  out: lmtcfe_out/docking_{mode}

@@ -17,10 +17,12 @@ explanation job (surrogate, black box, states, options) from them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.explain import Explanation
@@ -56,6 +58,7 @@ class Job:
     arrays_extra: Callable[[Explanation], dict] | None = None
     figure: Callable[[Explanation, str], Any] | None = None
     output_phrases: list[str] | None = None  # outputs as named in sentences ("the torque")
+    tables: Callable[[Explanation, str], Any] | None = None   # writes change tables to a dir
 
 
 # --------------------------------------------------------------------------- validation
@@ -330,6 +333,245 @@ def prepare_pendulum(config: dict, progress=None) -> Job:
                output_phrases=[f"the {name}" for name in meta.get("output_names", ["torque"])])
 
 
+# ------------------------------------------------------------------------------- docking
+DOCKING_POSE_TOLERANCE = (0.05, 0.05)   # m, rad: |d_obs|, |ψ̃_obs| mismatch still feasible
+DOCKING_ROLLOUT_STEPS = 200             # on-policy rollouts: steps per episode (docks in ~64)
+
+
+def docking_sampler(policy, env=None, steps: int = DOCKING_ROLLOUT_STEPS):
+    """``sampler(key, num) -> (num, 8)`` observations visited by the deterministic docking
+    ``policy`` (obs -> physical command) in episodes from the start distribution, up to and
+    excluding the step that docks or collides (an episode stops there), at most ``steps``
+    steps each. Runs batches of episodes until ``num`` states are collected and returns a
+    random subset of them (deterministic in ``key``)."""
+    from lmtcfe_jax import envs
+    env = env or envs.make("docking")
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def visited(key, episodes):
+        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+        def body(carry, _):
+            state, done = carry
+            obs = state.obs
+            new = jax.vmap(env.step_command)(state, policy(obs))
+            return (new, jnp.maximum(done, new.done)), (obs, done)
+
+        _, (obs, done) = jax.lax.scan(body, (state, jnp.zeros(episodes, jnp.float32)), None,
+                                      length=steps)
+        return obs.reshape(-1, obs.shape[-1]), done.reshape(-1) == 0
+
+    def sampler(key, num):
+        num = int(num)
+        chunks, have = [], 0
+        k = key
+        while have < num:
+            k, k_roll = jax.random.split(k)
+            episodes = max(16, 1 << int(np.ceil(np.log2(max(1, (num - have) // 40 + 1)))))
+            obs, active = visited(k_roll, min(episodes, 4096))
+            obs = np.asarray(obs)[np.asarray(active)]
+            chunks.append(obs)
+            have += len(obs)
+        obs = np.concatenate(chunks)
+        pick = np.asarray(jax.random.permutation(k, obs.shape[0]))[:num]
+        return obs[pick].astype(np.float32)
+
+    return sampler
+
+
+def docking_pose(berth, x_rel, y_rel, psi_rel) -> np.ndarray:
+    """Vessel poses η = (x, y, ψ) (..., 3) whose berth-relative observations are
+    (x̃, ỹ, ψ̃): ψ = ψ_berth − ψ̃ and position = berth − R(ψ) (x̃, ỹ) (the inverse of
+    :meth:`DockingEnv.berth_error`)."""
+    b = np.asarray(berth, np.float64)
+    x_rel, y_rel, psi_rel = (np.asarray(a, np.float64) for a in (x_rel, y_rel, psi_rel))
+    psi = np.angle(np.exp(1j * (b[2] - psi_rel)))
+    c, s = np.cos(psi), np.sin(psi)
+    x = b[0] - (c * x_rel - s * y_rel)
+    y = b[1] - (s * x_rel + c * y_rel)
+    return np.stack([x, y, psi], -1)
+
+
+def docking_obstacle_observations(env, eta) -> np.ndarray:
+    """(d_obs, ψ̃_obs) (..., 2) the env's geometry gives at poses η (..., 3)."""
+    eta = np.asarray(eta, np.float32)
+    shape = eta.shape[:-1]
+    flat = jnp.asarray(eta.reshape(-1, 3))
+    obs = _docking_observe(env)(flat)
+    return np.asarray(obs)[:, 3:5].reshape(shape + (2,))
+
+
+_OBSERVE_CACHE: dict = {}
+
+
+def _docking_observe(env):
+    key = id(env)
+    if key not in _OBSERVE_CACHE:
+        from lmtcfe_jax.envs.docking import VesselState
+
+        @jax.jit
+        def f(eta):
+            return jax.vmap(lambda e: env.observe(VesselState(eta=e, nu=jnp.zeros(3, jnp.float32))))(eta)
+        _OBSERVE_CACHE[key] = (env, f)
+    return _OBSERVE_CACHE[key][1]
+
+
+def docking_pose_feasibility(env, x, tolerance=DOCKING_POSE_TOLERANCE):
+    """Physical consistency of observations x (..., 8): the pose reconstructed from
+    (x̃, ỹ, ψ̃) (:func:`docking_pose`) must reproduce (d_obs, ψ̃_obs) within ``tolerance``
+    (m, rad) and lie inside the basin. Returns (feasible (...,) bool, pose (..., 3),
+    error (..., 2) = |d_obs mismatch| m, |ψ̃_obs mismatch| rad (wrapped)); NaN rows are
+    infeasible."""
+    x = np.asarray(x, np.float64)
+    finite = np.all(np.isfinite(x), axis=-1)
+    xs = np.where(finite[..., None], x, 0.0)
+    pose = docking_pose(env.berth, xs[..., 0], xs[..., 1], xs[..., 2])
+    geo = docking_obstacle_observations(env, pose).astype(np.float64)
+    err = np.stack([np.abs(geo[..., 0] - xs[..., 3]),
+                    np.abs(np.angle(np.exp(1j * (geo[..., 1] - xs[..., 4]))))], -1)
+    inside = np.all((pose[..., :2] >= env.basin_lower) & (pose[..., :2] <= env.basin_upper), -1)
+    feasible = finite & inside & (err[..., 0] <= tolerance[0]) & (err[..., 1] <= tolerance[1])
+    pose = np.where(finite[..., None], pose, np.nan)
+    err = np.where(finite[..., None], err, np.nan)
+    return feasible, pose, err
+
+
+def docking_targets(y, thruster: int, shift: float) -> np.ndarray:
+    """Per-state targets: the policy's command ``y`` (B, 5) with action ``thruster``
+    shifted by ``shift`` (in that action's unit), or by −shift where +shift would leave the
+    thruster's range (±ACTION_SCALE)."""
+    from lmtcfe_jax.envs.vessel import ACTION_SCALE
+    y = np.asarray(y, np.float32).copy()
+    lim = float(ACTION_SCALE[thruster])
+    up = y[:, thruster] + shift
+    y[:, thruster] = np.where(np.abs(up) <= lim, up, y[:, thruster] - shift)
+    return y
+
+
+DOCKING_DEFAULTS = {
+    "states": 10000, "mode": "contrast", "target": None, "target_action": 1,
+    "target_shift": 10.0, "target_tolerance": 0.1, "immutable_obstacle": False,
+    "output_bounds": None,
+    "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
+    "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
+    "out": "lmtcfe_out/docking_{mode}",
+}
+DOCKING_FILE_SECTIONS = ("seed", "env", "episode_length", "harbour", "network",
+                         "max_train_minutes", "ppo", "evaluation", "surrogate", "explain")
+
+
+def load_docking(policy_path=None, surrogate_path=None):
+    """(env, view, policy, tree, metadata) of the docking application."""
+    _quiet_brax_import()
+    from lmtcfe_jax import envs, policies, views
+    env = envs.make("docking")
+    view = views.get("docking")
+    policy = policies.load("docking", path=policy_path)
+    if surrogate_path is None:
+        tree, meta = policies.load_surrogate("docking")
+    else:
+        tree, meta = FlatTree.load(surrogate_path), FlatTree.load_metadata(surrogate_path)
+    if tree.num_features != 8 or tree.num_outputs != 5:
+        raise ConfigError(f"surrogate: a tree of {tree.num_features} features and "
+                          f"{tree.num_outputs} outputs does not fit the docking policy (8, 5)")
+    return env, view, policy, tree, meta or {}
+
+
+def prepare_docking(config: dict, progress=None) -> Job:
+    from lmtcfe_jax.envs.vessel import ACTION_NAMES, ACTION_UNITS
+    from lmtcfe_jax.fidelity import FidelityReport
+
+    c = _common(config)
+    target = _target(c["target"], 5)
+    thruster = _int("target_action", c["target_action"], 0)
+    if thruster > 4:
+        raise ConfigError(f"target_action: expected an action index 0..4, got {thruster}")
+    shift = _float("target_shift", c["target_shift"])
+    tol = _float("target_tolerance", c["target_tolerance"], 0.0)
+    if not isinstance(c["immutable_obstacle"], bool):
+        raise ConfigError(f"immutable_obstacle: expected true or false, got {c['immutable_obstacle']!r}")
+    figure_states = _int("figure_states", c["figure_states"], 0)
+    env, view, policy, tree, meta = load_docking(_optional_str("policy", c["policy"]),
+                                                 _optional_str("surrogate", c["surrogate"]))
+    black_box = jax.jit(view.black_box(policy))
+    _say(progress, f"rolling out the docking policy for {c['states']} on-policy states")
+    states = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
+    kwargs = _explain_kwargs(c, black_box)
+    lo = np.maximum(np.asarray(view.lower, np.float32), np.asarray(tree.data_lower, np.float32))
+    hi = np.minimum(np.asarray(view.upper, np.float32), np.asarray(tree.data_upper, np.float32))
+    kwargs.update(input_bounds=(lo, hi), target_tolerance=tol)
+    if c["immutable_obstacle"]:
+        kwargs["immutable"] = [3, 4]
+    if c["output_bounds"] is not None:
+        from lmtcfe_jax.envs.vessel import ACTION_SCALE
+        if c["output_bounds"] != "actuators":
+            raise ConfigError(f"output_bounds: expected null or 'actuators', got {c['output_bounds']!r}")
+        lim = np.asarray(ACTION_SCALE, np.float32)
+        kwargs["output_bounds"] = (-lim, lim)
+    if c["mode"] == "target":
+        kwargs["target"] = (target if target is not None
+                            else docking_targets(np.asarray(black_box(states)), thruster, shift))
+    fidelity = None
+    if "fidelity" in meta:
+        try:
+            fidelity = FidelityReport.from_dict(meta["fidelity"])
+        except (TypeError, ValueError):
+            fidelity = None
+    output_names = list(meta.get("output_names", ACTION_NAMES))
+    output_units = list(meta.get("output_units", ACTION_UNITS))
+
+    def feasibility(result):
+        return docking_pose_feasibility(env, np.asarray(result.x_cf))
+
+    cache = {}
+
+    def _feas(result):
+        if id(result) not in cache:
+            cache.clear()
+            cache[id(result)] = feasibility(result)
+        return cache[id(result)]
+
+    def summary_extra(result):
+        feasible, _, err = _feas(result)
+        valid = np.asarray(result.valid[:, 0])
+        share = float(feasible[:, 0][valid].mean()) if valid.any() else None
+        return {"feasibility": "pose", "immutable_obstacle": c["immutable_obstacle"],
+                "feasible_share": None if share is None else round(share, 4),
+                "feasible_tolerance": list(DOCKING_POSE_TOLERANCE),
+                "feasible_label": (f"pose-consistent (|Δd_obs| <= {DOCKING_POSE_TOLERANCE[0]:g} m, "
+                                   f"|Δψ_obs| <= {DOCKING_POSE_TOLERANCE[1]:g} rad)")}
+
+    def arrays_extra(result):
+        feasible, pose, err = _feas(result)
+        return {"pose_feasible": feasible, "cf_pose": pose, "pose_error": err,
+                "state_pose": docking_pose(env.berth, *np.moveaxis(np.asarray(result.states)[:, :3], -1, 0))}
+
+    def figure(result, path):
+        from lmtcfe_jax.viz.docking import plot_explanations
+        plot_explanations(result, env, num=figure_states,
+                          title=f"Docking, {c['mode']} mode: vessel at the state (red) and at the "
+                                f"counterfactual (black); arrows: thruster forces", path=path)
+
+    def tables(result, out_dir):
+        from lmtcfe_jax.report import write_change_tables
+        return write_change_tables(result, out_dir, feature_names=list(view.feature_names),
+                                   feature_units=list(view.feature_units),
+                                   output_names=output_names, output_units=output_units)
+
+    target_text = ("" if c["mode"] != "target" else
+                   f", target {target.tolist()}" if target is not None else
+                   f", target: own command with {output_names[thruster]} {shift:+g} "
+                   f"{output_units[thruster]}")
+    return Job(title=(f"docking, 8 observations -> 5 thruster commands, {c['mode']} mode"
+                      f"{target_text}{', d_obs and psi_obs immutable' if c['immutable_obstacle'] else ''}"),
+               tree=tree, states=states, black_box=black_box, explain_kwargs=kwargs,
+               feature_names=list(view.feature_names), feature_units=list(view.feature_units),
+               output_names=output_names, output_units=output_units, fidelity=fidelity,
+               info={"immutable_obstacle": c["immutable_obstacle"]},
+               summary_extra=summary_extra, arrays_extra=arrays_extra,
+               figure=figure if figure_states > 0 else None, tables=tables)
+
+
 # ----------------------------------------------------------------------------- registry
 @dataclasses.dataclass(frozen=True)
 class Application:
@@ -345,6 +587,8 @@ APPLICATIONS = {
                             "configs/pendulum.yaml (section explain:)", PENDULUM_FILE_SECTIONS),
     "synthetic": Application("synthetic", SYNTHETIC_DEFAULTS, prepare_synthetic,
                              "configs/synthetic.yaml"),
+    "docking": Application("docking", DOCKING_DEFAULTS, prepare_docking,
+                           "configs/docking.yaml (section explain:)", DOCKING_FILE_SECTIONS),
 }
 DEFAULT_APPLICATION = "pendulum"
 
@@ -375,7 +619,9 @@ def _say(progress, text):
         progress(text)
 
 
-__all__ = ["APPLICATIONS", "Application", "ConfigError", "DEFAULT_APPLICATION", "Job",
+__all__ = ["APPLICATIONS", "Application", "ConfigError", "DEFAULT_APPLICATION", "DOCKING_DEFAULTS",
+           "Job", "docking_obstacle_observations", "docking_pose", "docking_pose_feasibility",
+           "docking_sampler", "docking_targets", "load_docking",
            "PENDULUM_DEFAULTS", "SYNTHETIC_DEFAULTS", "circle_residual", "feasible_share",
            "get", "load_pendulum", "on_policy_states", "pendulum_input_bounds",
            "pendulum_targets"]

@@ -1,7 +1,8 @@
 """``lmtcfe``: the command line.
 
-    lmtcfe explain [pendulum|synthetic] [--states N] [--mode contrast|target] [--target Y ...]
-                   [--view xy|theta] [--feasibility auto|none|circle] [--config FILE]
+    lmtcfe explain [pendulum|docking|synthetic] [--states N] [--mode contrast|target] [--target Y ...]
+                   [--view xy|theta] [--feasibility auto|none|circle] [--immutable-obstacle]
+                   [--config FILE]
                    [--set KEY=VALUE ...] [--out DIR]
 
 Explains many states of an application in one call of :func:`lmtcfe_jax.explain`,
@@ -15,6 +16,11 @@ Applications (:mod:`lmtcfe_jax.apps`):
 * ``pendulum`` (default): the shipped PPO policy of Pendulum-v1 and its 220-leaf surrogate
   in view ``xy`` (cos θ, sin θ, θ̇) or ``theta`` (θ, θ̇), on-policy states; settings in the
   ``explain:`` section of ``configs/pendulum.yaml``;
+* ``docking``: the shipped PPO docking policy (8 observations -> 5 thruster commands) and
+  its 312-leaf surrogate, on-policy states; every counterfactual checked for a consistent
+  pose (``--immutable-obstacle`` keeps d_obs, psi_obs); Fig. 3-style change tables
+  (``explanations.md``/``.csv``) and a harbour figure; ``explain:`` section of
+  ``configs/docking.yaml``;
 * ``synthetic``: a built-in smooth black box and a tree fitted to it
   (``configs/synthetic.yaml``).
 
@@ -38,8 +44,8 @@ from lmtcfe_jax import apps
 from lmtcfe_jax.apps import ConfigError, PENDULUM_DEFAULTS, SYNTHETIC_DEFAULTS  # noqa: F401
 
 # Options of ``lmtcfe explain`` and the setting each one sets.
-_OPTIONS = ("states", "mode", "target", "view", "feasibility", "num_explanations",
-            "candidates", "alpha", "beta", "sparsity", "seed", "examples", "out")
+_OPTIONS = ("states", "mode", "target", "view", "feasibility", "immutable_obstacle",
+            "num_explanations", "candidates", "alpha", "beta", "sparsity", "seed", "examples", "out")
 
 
 def load_config(path: str | None, defaults: dict, sections: tuple[str, ...] | None = None) -> dict:
@@ -98,10 +104,14 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--mode", choices=["contrast", "target"])
     ex.add_argument("--target", type=float, nargs="+",
                     help="target outputs Y (target mode); pendulum default: each state's own "
-                         "torque + target_shift")
+                         "torque + target_shift; docking (5 numbers: F_bow N, F_port N, "
+                         "alpha_port rad, F_stbd N, alpha_stbd rad) default: each state's own "
+                         "command with action target_action (1: F_port) + target_shift (10 N)")
     ex.add_argument("--view", choices=["xy", "theta"], help="pendulum feature view")
     ex.add_argument("--feasibility", choices=["auto", "none", "circle"],
                     help="pendulum: keep counterfactuals on the unit circle (auto: circle in xy)")
+    ex.add_argument("--immutable-obstacle", dest="immutable_obstacle", action="store_true",
+                    default=None, help="docking: keep d_obs and psi_obs unchanged")
     ex.add_argument("--num-explanations", type=int, dest="num_explanations")
     ex.add_argument("--candidates", help="'all' or a number of leaves")
     ex.add_argument("--alpha", type=float)
@@ -219,6 +229,14 @@ def _run(app, config: dict, progress: _Progress) -> int:
         print("explanations:")
         pick = _example_states(np.asarray(result.states), ok, c["examples"])
         for i in pick:
+            if job.tables is not None:
+                from lmtcfe_jax.report import change_rows, format_change_table
+                rows = change_rows(result, int(i), feature_names=job.feature_names,
+                                   feature_units=job.feature_units,
+                                   output_names=job.output_names, output_units=job.output_units)
+                print("\n".join("  " + line for line in
+                                format_change_table(rows, title=f"state {int(i)}").splitlines()))
+                continue
             print("  " + describe(result, int(i), feature_names=job.feature_names,
                                   feature_units=job.feature_units,
                                   output_names=job.output_phrases or job.output_names,
@@ -229,6 +247,8 @@ def _run(app, config: dict, progress: _Progress) -> int:
         out = out.format(**{k: v for k, v in config.items() if isinstance(v, (str, int, float))})
         arrays = job.arrays_extra(result) if job.arrays_extra is not None else {}
         write_results(out, result, summary, arrays)
+        if job.tables is not None:
+            print("wrote " + " and ".join(job.tables(result, out)))
         if job.figure is not None:
             path = os.path.join(out, "figure.png")
             job.figure(result, path)

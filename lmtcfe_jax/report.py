@@ -83,7 +83,11 @@ def format_summary(summary: dict) -> str:
         rows.append(("mean |dx|", ", ".join(f"{k} {v:.4g}{_unit(units.get(k, ''))}"
                                             for k, v in summary["mean_abs_dx_by_feature"].items())))
         rows.append(("mean features changed", f"{summary['mean_features_changed']:.3g}"))
-    if "feasible_share" in summary:
+    if "feasible_share" in summary and "feasible_label" in summary:
+        share = summary["feasible_share"]
+        rows.append((f"feasible: {summary['feasible_label']}",
+                     "n/a" if share is None else f"{100 * share:.2f}% of explained"))
+    elif "feasible_share" in summary:
         share = summary["feasible_share"]
         rows.append((f"feasible (|x²+y²-1| <= {summary.get('feasible_tolerance', 1e-3):g})",
                      "n/a" if share is None else
@@ -118,3 +122,73 @@ def describe(result: Explanation, i: int, rank: int = 0, feature_names=None, out
 
 def _unit(unit: str) -> str:
     return f" {unit}" if unit else ""
+
+
+def change_rows(result: Explanation, i: int, rank: int = 0, *, feature_names, feature_units,
+                output_names, output_units) -> list[tuple[str, str, str, float, float, float]]:
+    """State ``i``'s explanation ``rank`` as rows (kind, name, unit, value, counterfactual
+    value, change) in the style of Fig. 3 of Gjærum et al.: every feature ("state"), then
+    every output ("action", the black box's where it was given, else the tree's)."""
+    x = np.asarray(result.states[i], np.float64)
+    x_cf = np.asarray(result.x_cf[i, rank], np.float64)
+    y = np.asarray(result.reference_output[i], np.float64)
+    y_cf = np.asarray((result.y_cf_black_box if result.y_cf_black_box is not None
+                       else result.y_cf_tree)[i, rank], np.float64)
+    rows = [("state", n, u, a, b, b - a) for n, u, a, b in zip(feature_names, feature_units, x, x_cf)]
+    rows += [("action", n, u, a, b, b - a) for n, u, a, b in zip(output_names, output_units, y, y_cf)]
+    return rows
+
+
+def format_change_table(rows, title: str | None = None, markdown: bool = False) -> str:
+    """Rows of :func:`change_rows` as an aligned text table (or a markdown table); changes
+    below 1e-6 in magnitude shown as 0 (unchanged)."""
+    head = ("", "name", "unit", "value", "counterfactual", "change")
+    body = [(kind, name, unit, f"{a:+.3f}", f"{b:+.3f}",
+             "0" if abs(d) < 1e-6 else f"{d:+.3f}") for kind, name, unit, a, b, d in rows]
+    if markdown:
+        lines = ([f"**{title}**", ""] if title else []) + [
+            "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += ["| " + " | ".join(r) + " |" for r in body]
+        return "\n".join(lines)
+    widths = [max(len(r[k]) for r in [head] + body) for k in range(len(head))]
+    lines = [title] if title else []
+    lines += ["  ".join(c.rjust(w) if k >= 3 else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths)))
+              for r in [head] + body]
+    return "\n".join(lines)
+
+
+def write_change_tables(result: Explanation, out_dir: str, indices=None, rank: int = 0, *,
+                        feature_names, feature_units, output_names, output_units,
+                        num_markdown: int = 20) -> list[str]:
+    """``explanations.csv`` (one row per explained state: each feature's and each
+    output's value, counterfactual value and change) and ``explanations.md`` (Fig. 3-style
+    tables of the first ``num_markdown`` of ``indices``, default the explained states) in
+    ``out_dir``. Returns the paths written."""
+    import csv
+    import os
+    os.makedirs(out_dir, exist_ok=True)
+    ok = np.flatnonzero((np.asarray(result.status) == Status.OK) & np.asarray(result.valid[:, rank]))
+    indices = ok if indices is None else np.asarray(indices, int)
+    names = dict(feature_names=feature_names, feature_units=feature_units,
+                 output_names=output_names, output_units=output_units)
+    csv_path = os.path.join(out_dir, "explanations.csv")
+    with open(csv_path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        cols = ["state"]
+        for n, u in list(zip(feature_names, feature_units)) + list(zip(output_names, output_units)):
+            unit = f" ({u})" if u else ""
+            cols += [f"{n}{unit}", f"{n}_cf{unit}", f"d_{n}{unit}"]
+        w.writerow(cols)
+        for i in indices:
+            row = [int(i)]
+            for _, _, _, a, b, d in change_rows(result, int(i), rank, **names):
+                row += [f"{a:.6g}", f"{b:.6g}", f"{d:.6g}"]
+            w.writerow(row)
+    md_path = os.path.join(out_dir, "explanations.md")
+    with open(md_path, "w") as fh:
+        fh.write("# Counterfactual explanations: the state, the counterfactual state and the "
+                 "change of each feature, and the actions at both\n\n")
+        for i in indices[:num_markdown]:
+            fh.write(format_change_table(change_rows(result, int(i), rank, **names),
+                                         title=f"state {int(i)}", markdown=True) + "\n\n")
+    return [csv_path, md_path]

@@ -9,7 +9,8 @@ u, v, r) to the 5 thruster commands (B, 5) = (F_bow N, F_port N, α_port rad, F_
 α_stbd rad), ``(14, 25, π/2, 25, π/2) · tanh(mean)``.
 ``load_surrogate("pendulum", view)`` is the linear model tree of
 ``scripts/fit_pendulum_surrogate.py`` in feature view ``view`` (see :mod:`lmtcfe_jax.views`)
-and its metadata (fidelity report, feature names, ...).
+and its metadata (fidelity report, feature names, ...); ``load_surrogate("docking")`` the
+312-leaf tree of ``scripts/fit_docking_surrogate.py`` (8 observations -> 5 commands).
 """
 
 from __future__ import annotations
@@ -37,8 +38,15 @@ def policy_path(name: str) -> Path:
     return _dir(name) / "policy.npz"
 
 
-def surrogate_path(name: str, view: str) -> Path:
-    return _dir(name) / f"surrogate_{view}.npz"
+_SINGLE_SURROGATE = {"docking": "obs"}   # envs with one shipped surrogate (surrogate.npz)
+
+
+def surrogate_path(name: str, view: str | None = None) -> Path:
+    """``surrogate_<view>.npz`` (pendulum, default view xy), or ``surrogate.npz`` for an env
+    with a single surrogate in its default view (docking, view ``obs``)."""
+    if name in _SINGLE_SURROGATE and view in (None, _SINGLE_SURROGATE[name]):
+        return _dir(name) / "surrogate.npz"
+    return _dir(name) / f"surrogate_{'xy' if view is None else view}.npz"
 
 
 def load(name: str = "pendulum", path: str | os.PathLike | None = None) -> Callable[[jax.Array], jax.Array]:
@@ -59,8 +67,9 @@ def load_evaluation(name: str = "pendulum") -> dict[str, Any]:
         return json.load(fh)
 
 
-def load_surrogate(name: str = "pendulum", view: str = "xy"):
-    """(FlatTree, metadata) of the shipped surrogate of policy ``name`` in feature view ``view``."""
+def load_surrogate(name: str = "pendulum", view: str | None = None):
+    """(FlatTree, metadata) of the shipped surrogate of policy ``name`` in feature view
+    ``view`` (default: pendulum ``xy``; docking its one surrogate, view ``obs``)."""
     from lmtcfe_jax.tree import FlatTree
     path = surrogate_path(name, view)
     if not path.exists():

@@ -1,0 +1,148 @@
+"""The docking vessel at a state and at its counterfactual in the harbour.
+
+A counterfactual changes the 8 observations (x̃, ỹ, ψ̃, d_obs, ψ̃_obs, u, v, r), not the
+vessel's pose; the pose drawn for it is the one its berth-relative observations (x̃, ỹ, ψ̃)
+give (the berth pose is known: :func:`lmtcfe_jax.apps.docking_pose` inverts the relative
+pose). Whether that pose also reproduces the counterfactual's (d_obs, ψ̃_obs) is
+:func:`lmtcfe_jax.apps.docking_pose_feasibility`; an inconsistent one is drawn dashed.
+
+Frame as the env's (NED): x north (drawn up), y east (drawn right), heading ψ from north
+towards east. Drawn: the quay walls, the obstacles (grey), the berth (dotted hull outline),
+the hull at the state (red) and at the counterfactual (black), and each thruster's force
+as an arrow from the thruster (the bow tunnel thruster laterally, the stern azimuths along
+their angle; length proportional to the force, :data:`ARROW_M_PER_N` metres per newton).
+Figures are built without pyplot (no global state; savefig renders with Agg).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Polygon, Rectangle
+
+from lmtcfe_jax.explain import Explanation, Status
+
+STATE_COLOUR = "#d62728"
+CF_COLOUR = "black"
+ARROW_M_PER_N = 0.12          # arrow length per newton of thrust (25 N -> 3 m)
+
+
+def _world(points, eta):
+    """Body-frame points (..., 2) (x forward, y starboard) -> world (x north, y east)."""
+    c, s = np.cos(eta[2]), np.sin(eta[2])
+    rot = np.array([[c, -s], [s, c]])
+    return np.asarray(eta[:2]) + np.asarray(points) @ rot.T
+
+
+def thruster_forces(params, command):
+    """[(position (2,), force (2,))] in the body frame of the bow, port and starboard
+    thrusters for a physical command (F_bow, F_port, α_port, F_stbd, α_stbd)."""
+    f_bow, f_p, a_p, f_s, a_s = (float(v) for v in command)
+    return [(np.asarray(params.bow_pos), np.array([0.0, f_bow])),
+            (np.asarray(params.port_pos), f_p * np.array([np.cos(a_p), np.sin(a_p)])),
+            (np.asarray(params.stbd_pos), f_s * np.array([np.cos(a_s), np.sin(a_s)]))]
+
+
+def draw_harbour(ax, env) -> None:
+    """Walls, obstacles and the berth of ``env`` (a DockingEnv) on ``ax`` (east right,
+    north up)."""
+    for (x0, y0), (x1, y1) in np.asarray(env.harbour["walls"], float):
+        ax.plot([y0, y1], [x0, x1], color="0.25", lw=2.5, solid_capstyle="butt")
+    for x0, y0, x1, y1 in env.harbour["obstacles"]:
+        ax.add_patch(Rectangle((y0, x0), y1 - y0, x1 - x0, facecolor="0.7", edgecolor="0.4"))
+    berth = _world(np.asarray(env.corners), np.asarray(env.berth, float))
+    ax.add_patch(Polygon(berth[:, ::-1], closed=True, fill=False, ls=":", lw=1.2,
+                         edgecolor="tab:green"))
+    ax.set_aspect("equal")
+    lo, hi = env.basin_lower, env.basin_upper
+    ax.set_xlim(lo[1] - 1, hi[1] + 1)
+    ax.set_ylim(lo[0] - 1, hi[0] + 1)
+    ax.set_xlabel("east y (m)", fontsize=8)
+    ax.set_ylabel("north x (m)", fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def draw_vessel(ax, env, eta, command=None, colour=STATE_COLOUR, dashed=False, lw=1.8) -> None:
+    """The hull at pose η (3,) and, with ``command``, its thruster forces as arrows."""
+    eta = np.asarray(eta, float)
+    if not np.all(np.isfinite(eta)):
+        return
+    hull = _world(np.asarray(env.corners), eta)
+    ax.add_patch(Polygon(hull[:, ::-1], closed=True, fill=False, edgecolor=colour, lw=lw,
+                         ls="--" if dashed else "-", zorder=3))
+    bow = _world(np.array([[env.params.length / 2 + 0.4, 0.0]]), eta)[0]
+    mid = eta[:2]
+    ax.plot([mid[1], bow[1]], [mid[0], bow[0]], color=colour, lw=0.8, zorder=3)
+    if command is None:
+        return
+    for pos, force in thruster_forces(env.params, command):
+        if np.hypot(*force) < 1e-3:
+            continue
+        start = _world(pos[None], eta)[0]
+        end = _world((pos + ARROW_M_PER_N * force)[None], eta)[0]
+        ax.annotate("", xy=(end[1], end[0]), xytext=(start[1], start[0]), zorder=4,
+                    arrowprops=dict(arrowstyle="-|>,head_length=0.4,head_width=0.2",
+                                    color=colour, lw=1.2, shrinkA=0, shrinkB=0))
+
+
+def pick_states(result: Explanation, num: int = 4) -> np.ndarray:
+    """Up to ``num`` explained states (status OK, valid) spread over the distance to the
+    berth (deterministic)."""
+    ok = np.flatnonzero((np.asarray(result.status) == Status.OK) & np.asarray(result.valid[:, 0]))
+    if ok.size <= num:
+        return ok
+    dist = np.hypot(*np.asarray(result.states)[ok, :2].T)
+    order = ok[np.argsort(dist, kind="stable")]
+    return order[np.unique(np.linspace(0, order.size - 1, num).round().astype(int))]
+
+
+def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, rank: int = 0,
+                      title: str | None = None, path=None):
+    """A row of harbour panels, one per explained state (``indices``, default
+    :func:`pick_states`): the vessel at the state (red) with the policy's thrust there,
+    and at the pose of the counterfactual (black; dashed where that pose does not reproduce
+    the counterfactual's d_obs, ψ̃_obs) with the policy's thrust at the counterfactual.
+    Writes a PNG to ``path`` when given; returns the Figure (no pyplot)."""
+    from lmtcfe_jax.apps import docking_pose, docking_pose_feasibility
+    if indices is None:
+        indices = pick_states(result, num)
+    indices = [int(i) for i in np.atleast_1d(indices)]
+    cols = max(1, len(indices))
+    fig = Figure(figsize=(3.6 * cols, 4.6), layout="constrained")
+    axes = fig.subplots(1, cols, squeeze=False)[0]
+    states = np.asarray(result.states)
+    x_cf = np.asarray(result.x_cf[:, rank])
+    y = np.asarray(result.reference_output)
+    y_cf = np.asarray((result.y_cf_black_box if result.y_cf_black_box is not None
+                       else result.y_cf_tree)[:, rank])
+    for ax, i in zip(axes, indices):
+        draw_harbour(ax, env)
+        eta = docking_pose(env.berth, *states[i, :3])
+        draw_vessel(ax, env, eta, y[i], STATE_COLOUR, lw=2.4)
+        lines = []
+        if bool(np.asarray(result.valid)[i, rank]):
+            feasible, eta_cf, err = docking_pose_feasibility(env, x_cf[i])
+            draw_vessel(ax, env, eta_cf, y_cf[i], CF_COLOUR, dashed=not bool(feasible))
+            names = ("x̃", "ỹ", "ψ̃", "d_obs", "ψ̃_obs", "u", "v", "r")
+            changed = np.flatnonzero(np.abs(x_cf[i] - states[i]) > 1e-6)
+            lines = [f"{names[j]}: {states[i, j]:+.2f} → {x_cf[i, j]:+.2f}" for j in changed[:4]]
+            lines.append("pose consistent" if feasible else
+                         f"pose inconsistent (Δd_obs {err[0]:.2f} m, Δψ_obs {err[1]:.2f} rad)")
+        else:
+            lines = [f"no explanation ({Status(int(np.asarray(result.status)[i])).name.lower()})"]
+        ax.set_title(f"state {i}", fontsize=9)
+        ax.text(0.02, 0.02, "\n".join(lines), transform=ax.transAxes, fontsize=7,
+                va="bottom", ha="left", bbox=dict(facecolor="white", alpha=0.8, lw=0))
+    handles = [Line2D([], [], color=STATE_COLOUR, lw=2.4, label="state, thrust there"),
+               Line2D([], [], color=CF_COLOUR, lw=1.8, label="counterfactual pose, thrust there"),
+               Line2D([], [], color="tab:green", ls=":", label="berth")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    fig.suptitle(title or "Docking: state (red) and counterfactual (black)", fontsize=9)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig
+
+
+__all__ = ["ARROW_M_PER_N", "draw_harbour", "draw_vessel", "pick_states", "plot_explanations",
+           "thruster_forces"]
