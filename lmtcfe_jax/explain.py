@@ -88,7 +88,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
             feasibility=None, target_tolerance: float = 0.05, state_chunk: int = 64,
-            leaf_chunk: int = 8, solver: SolverOptions = SolverOptions()) -> Explanation:
+            leaf_chunk: int = 8, solver: SolverOptions = SolverOptions(),
+            devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
     Minimises, over the candidate leaves and the points x' of each leaf's box,
@@ -127,6 +128,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
       state_chunk: states solved together (memory and straggler control).
       leaf_chunk: leaves solved per branch-and-bound step.
       solver: :class:`SolverOptions`.
+      devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh),
+        default all local devices; the result equals one device's.
 
     Returns:
       An :class:`Explanation`. Works inside ``jax.jit`` with these options static and
@@ -183,14 +186,34 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
     o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
     state_chunk = max(1, min(int(state_chunk), B))
-    return _explain(tree, states, target, cons, f_scale, o_scale,
-                    jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity),
-                    black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
-                    sparse=sparsity > 0, feasibility=feasibility,
-                    num_explanations=int(num_explanations),
-                    num_candidates=num_candidates, ordering=ordering,
-                    target_tolerance=float(target_tolerance), state_chunk=state_chunk,
-                    leaf_chunk=int(leaf_chunk), solver=solver)
+    solve = functools.partial(
+        _explain, black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
+        sparse=sparsity > 0, feasibility=feasibility, num_explanations=int(num_explanations),
+        num_candidates=num_candidates, ordering=ordering, target_tolerance=float(target_tolerance),
+        state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
+    args = (tree, states, target, cons, f_scale, o_scale,
+            jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity))
+    devices = list(jax.local_devices() if devices is None else devices)
+    if len(devices) == 1:
+        return solve(*args)
+    return _sharded(solve, args, devices)
+
+
+def _sharded(solve, args, devices) -> Explanation:
+    """The batch split across ``devices`` (a 1-D mesh), each solving its rows; rows are
+    independent, so the result equals one device's. The batch is padded to a multiple of
+    the device count with copies of its first row, dropped afterwards."""
+    tree, states, target = args[:3]
+    B, count = states.shape[0], len(devices)
+    pad = -B % count
+    pad_rows = lambda a: None if a is None else jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)])
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    rows, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
+    specs = (whole, rows, None if target is None else rows) + (whole,) * (len(args) - 3)
+    # check_vma off: the solver's loops start from constants that are not per-shard typed.
+    run = jax.shard_map(solve, mesh=mesh, in_specs=specs, out_specs=rows, check_vma=False)
+    result = run(tree, pad_rows(states), pad_rows(target), *args[3:])
+    return jax.tree_util.tree_map(lambda a: a[:B], result)
 
 
 @functools.partial(jax.jit, static_argnames=(
