@@ -24,6 +24,11 @@ def env():
     return envs.make("docking")
 
 
+@pytest.fixture(scope="module")
+def sampler(env):
+    return apps.docking_sampler(policies.load("docking"), env)   # one compiled rollout
+
+
 def test_shipped_surrogate_loads_with_its_fidelity():
     tree, meta = policies.load_surrogate("docking")
     assert tree.num_features == 8 and tree.num_outputs == 5
@@ -44,9 +49,8 @@ def test_pose_reconstruction_round_trips(env):
     np.testing.assert_allclose(np.angle(np.exp(1j * (back[:, 2] - eta[:, 2]))), 0, atol=1e-5)
 
 
-def test_feasibility_true_for_real_states(env):
-    policy = policies.load("docking")
-    obs = apps.docking_sampler(policy, env)(jax.random.PRNGKey(1), 256)
+def test_feasibility_true_for_real_states(env, sampler):
+    obs = sampler(jax.random.PRNGKey(1), 256)
     feasible, pose, err = apps.docking_pose_feasibility(env, obs)
     assert feasible.shape == (256,) and pose.shape == (256, 3)
     assert feasible.mean() == 1.0, err[~feasible]
@@ -56,9 +60,8 @@ def test_feasibility_true_for_real_states(env):
     np.testing.assert_allclose(obs_again[:, [0, 1, 3, 5, 6, 7]], obs[:, [0, 1, 3, 5, 6, 7]], atol=2e-3)
 
 
-def test_feasibility_false_for_an_inconsistent_obstacle_observation(env):
-    policy = policies.load("docking")
-    obs = apps.docking_sampler(policy, env)(jax.random.PRNGKey(2), 16)
+def test_feasibility_false_for_an_inconsistent_obstacle_observation(env, sampler):
+    obs = sampler(jax.random.PRNGKey(2), 16)
     moved = obs.copy()
     moved[:, 3] += 1.0                       # d_obs 1 m off what the pose gives
     assert not apps.docking_pose_feasibility(env, moved)[0].any()
@@ -117,12 +120,12 @@ def test_docking_config_explain_section_matches_defaults():
     assert cfg["explain"] == apps.DOCKING_DEFAULTS
 
 
-def test_docking_figure_without_pyplot(env, tmp_path):
+def test_docking_figure_without_pyplot(env, sampler, tmp_path):
     from lmtcfe_jax.explain import explain
     from lmtcfe_jax.viz.docking import plot_explanations
     tree, _ = policies.load_surrogate("docking")
     policy = policies.load("docking")
-    states = apps.docking_sampler(policy, env)(jax.random.PRNGKey(3), 8)
+    states = sampler(jax.random.PRNGKey(3), 8)
     result = explain(tree, states, mode="contrast", black_box=jax.jit(policy), immutable=[3, 4])
     fig = plot_explanations(result, env, num=2, path=tmp_path / "f.png")
     assert fig.canvas.manager is None                     # not a pyplot figure
