@@ -80,8 +80,8 @@ explain:                     # `lmtcfe explain docking [--config configs/docking
   states: 10000              # on-policy observations explained in one call
   mode: contrast             # contrast | target
   target: null               # 5 commands (N, N, rad, N, rad); null: each state's own command
-  target_action: 1           # ... with this action shifted (0 F_bow, 1 F_port, 2 alpha_port, 3 F_stbd, 4 alpha_stbd)
-  target_shift: 10.0         # ... by this much in its unit (minus it where plus leaves the thruster's range)
+  target_action: 0           # ... with this action shifted (0 F_bow, 1 F_port, 2 alpha_port, 3 F_stbd, 4 alpha_stbd)
+  target_shift: 5.0          # ... by this much in its unit (minus it where plus leaves the thruster's range)
   target_tolerance: 0.1      # target met: within this many output scales in every output
   immutable_obstacle: false  # true: d_obs and psi_obs may not change
   output_bounds: null        # 'actuators': the surrogate's outputs at x_cf within the thrusters' limits (much slower)

@@ -7,6 +7,17 @@ explanation job (surrogate, black box, states, options) from them.
   the policy; in the xy view the counterfactuals kept on the unit circle by
   :class:`lmtcfe_jax.feasibility.UnitCircle` (``feasibility: circle``). Settings: the
   ``explain:`` section of ``configs/pendulum.yaml`` (:data:`PENDULUM_DEFAULTS`).
+* ``docking``: the shipped PPO docking policy (8 observations x̃, ỹ, ψ̃, d_obs, ψ̃_obs, u,
+  v, r -> 5 thruster commands F_bow N, F_port N, α_port rad, F_stbd N, α_stbd rad) and its
+  312-leaf tree (``scripts/fit_docking_surrogate.py``); on-policy states
+  (:func:`docking_sampler`); every counterfactual verified by the policy and checked for a
+  physically consistent pose (:func:`docking_pose_feasibility`: the pose reconstructed from
+  x̃, ỹ, ψ̃ must reproduce d_obs, ψ̃_obs); ``immutable_obstacle`` keeps d_obs and ψ̃_obs
+  fixed; target mode's default target is each state's own command with action
+  ``target_action`` (0, the bow thruster F_bow) shifted by ``target_shift`` (+5 N; −5 N
+  where +5 N would exceed its 14 N; the stern thrusters sit at full forward thrust in
+  most on-policy states), or a fixed ``target`` of 5 numbers. Settings: the
+  ``explain:`` section of ``configs/docking.yaml`` (:data:`DOCKING_DEFAULTS`).
 * ``synthetic``: a built-in smooth m-input, n-output black box and a tree fitted to it with
   :func:`lmtcfe_jax.fit_surrogate` (``configs/synthetic.yaml``,
   :data:`SYNTHETIC_DEFAULTS`).
@@ -449,8 +460,8 @@ def docking_targets(y, thruster: int, shift: float) -> np.ndarray:
 
 
 DOCKING_DEFAULTS = {
-    "states": 10000, "mode": "contrast", "target": None, "target_action": 1,
-    "target_shift": 10.0, "target_tolerance": 0.1, "immutable_obstacle": False,
+    "states": 10000, "mode": "contrast", "target": None, "target_action": 0,
+    "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False,
     "output_bounds": None,
     "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
     "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,

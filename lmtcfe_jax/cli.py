@@ -106,7 +106,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="target outputs Y (target mode); pendulum default: each state's own "
                          "torque + target_shift; docking (5 numbers: F_bow N, F_port N, "
                          "alpha_port rad, F_stbd N, alpha_stbd rad) default: each state's own "
-                         "command with action target_action (1: F_port) + target_shift (10 N)")
+                         "command with action target_action (0: F_bow) + target_shift (5 N)")
     ex.add_argument("--view", choices=["xy", "theta"], help="pendulum feature view")
     ex.add_argument("--feasibility", choices=["auto", "none", "circle"],
                     help="pendulum: keep counterfactuals on the unit circle (auto: circle in xy)")

@@ -125,26 +125,32 @@ def _unit(unit: str) -> str:
 
 
 def change_rows(result: Explanation, i: int, rank: int = 0, *, feature_names, feature_units,
-                output_names, output_units) -> list[tuple[str, str, str, float, float, float]]:
+                output_names, output_units) -> list[tuple]:
     """State ``i``'s explanation ``rank`` as rows (kind, name, unit, value, counterfactual
-    value, change) in the style of Fig. 3 of Gjærum et al.: every feature ("state"), then
+    value, change, target (target mode, actions; else NaN)) in the style of Fig. 3 of Gjærum et al.: every feature ("state"), then
     every output ("action", the black box's where it was given, else the tree's)."""
     x = np.asarray(result.states[i], np.float64)
     x_cf = np.asarray(result.x_cf[i, rank], np.float64)
     y = np.asarray(result.reference_output[i], np.float64)
     y_cf = np.asarray((result.y_cf_black_box if result.y_cf_black_box is not None
                        else result.y_cf_tree)[i, rank], np.float64)
-    rows = [("state", n, u, a, b, b - a) for n, u, a, b in zip(feature_names, feature_units, x, x_cf)]
-    rows += [("action", n, u, a, b, b - a) for n, u, a, b in zip(output_names, output_units, y, y_cf)]
+    target = (np.full(y.shape, np.nan) if result.target is None else
+              np.broadcast_to(np.asarray(result.target, np.float64), result.reference_output.shape)[i])
+    rows = [("state", n, u, a, b, b - a, np.nan)
+            for n, u, a, b in zip(feature_names, feature_units, x, x_cf)]
+    rows += [("action", n, u, a, b, b - a, t)
+             for n, u, a, b, t in zip(output_names, output_units, y, y_cf, target)]
     return rows
 
 
 def format_change_table(rows, title: str | None = None, markdown: bool = False) -> str:
     """Rows of :func:`change_rows` as an aligned text table (or a markdown table); changes
     below 1e-6 in magnitude shown as 0 (unchanged)."""
-    head = ("", "name", "unit", "value", "counterfactual", "change")
-    body = [(kind, name, unit, f"{a:+.3f}", f"{b:+.3f}",
-             "0" if abs(d) < 1e-6 else f"{d:+.3f}") for kind, name, unit, a, b, d in rows]
+    has_target = any(np.isfinite(r[6]) for r in rows)
+    head = ("", "name", "unit", "value", "counterfactual", "change") + (("target",) if has_target else ())
+    body = [(kind, name, unit, f"{a:+.3f}", f"{b:+.3f}", "0" if abs(d) < 1e-6 else f"{d:+.3f}")
+            + ((f"{t:+.3f}" if np.isfinite(t) else "",) if has_target else ())
+            for kind, name, unit, a, b, d, t in rows]
     if markdown:
         lines = ([f"**{title}**", ""] if title else []) + [
             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -178,11 +184,16 @@ def write_change_tables(result: Explanation, out_dir: str, indices=None, rank: i
         for n, u in list(zip(feature_names, feature_units)) + list(zip(output_names, output_units)):
             unit = f" ({u})" if u else ""
             cols += [f"{n}{unit}", f"{n}_cf{unit}", f"d_{n}{unit}"]
+        if result.target is not None:
+            cols += [f"{n}_target{f' ({u})' if u else ''}" for n, u in zip(output_names, output_units)]
         w.writerow(cols)
         for i in indices:
             row = [int(i)]
-            for _, _, _, a, b, d in change_rows(result, int(i), rank, **names):
+            rows = change_rows(result, int(i), rank, **names)
+            for _, _, _, a, b, d, _ in rows:
                 row += [f"{a:.6g}", f"{b:.6g}", f"{d:.6g}"]
+            if result.target is not None:
+                row += [f"{r[6]:.6g}" for r in rows if r[0] == "action"]
             w.writerow(row)
     md_path = os.path.join(out_dir, "explanations.md")
     with open(md_path, "w") as fh:
