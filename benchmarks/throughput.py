@@ -1,6 +1,6 @@
 """States explained per second on synthetic trees of the paper's sizes.
 
-    python benchmarks/throughput.py [--states 4096] [--repeats 3]
+    python benchmarks/throughput.py [--states 4096] [--repeats 3] [--host-devices 2]
 
 Prints one JSON line per configuration (and writes them to
 benchmarks/results/throughput.json): compile time, states/s for a batch with
@@ -13,7 +13,13 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
+
+if __name__ == "__main__" and "--host-devices" in sys.argv:
+    # XLA reads this once, before jax starts: one host device per core to use.
+    count = sys.argv[sys.argv.index("--host-devices") + 1]
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={count}"
 
 import jax
 import numpy as np
@@ -61,7 +67,8 @@ def run(config, mode, num_states, repeats, seed=0):
         "single_state_latency_ms": round(single_s * 1e3, 3),
         "status_counts": {"ok": int(status[0]), "no_improvement": int(status[1]),
                           "infeasible": int(status[2]), "invalid_input": int(status[3])},
-        "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
+        "device": jax.devices()[0].device_kind, "devices": len(jax.local_devices()),
+        "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
     }
 
@@ -71,6 +78,8 @@ def main():
     parser.add_argument("--states", type=int, default=4096)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes", default="contrast,target")
+    parser.add_argument("--host-devices", type=int, default=1,
+                        help="split each batch across this many CPU devices (one per core)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "throughput.json"))
     args = parser.parse_args()
     rows = []

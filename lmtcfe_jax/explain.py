@@ -128,8 +128,9 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
       state_chunk: states solved together (memory and straggler control).
       leaf_chunk: leaves solved per branch-and-bound step.
       solver: :class:`SolverOptions`.
-      devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh),
-        default all local devices; the result equals one device's.
+      devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh);
+        default all local devices, for batches of at least ``state_chunk`` states per
+        device. The result equals one device's.
 
     Returns:
       An :class:`Explanation`. Works inside ``jax.jit`` with these options static and
@@ -186,34 +187,35 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
     o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
     state_chunk = max(1, min(int(state_chunk), B))
-    solve = functools.partial(
-        _explain, black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
+    devices_default = devices is None
+    static = dict(
+        black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
         sparse=sparsity > 0, feasibility=feasibility, num_explanations=int(num_explanations),
         num_candidates=num_candidates, ordering=ordering, target_tolerance=float(target_tolerance),
         state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
     args = (tree, states, target, cons, f_scale, o_scale,
             jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity))
-    devices = list(jax.local_devices() if devices is None else devices)
-    if len(devices) == 1:
-        return solve(*args)
-    return _sharded(solve, args, devices)
-
-
-def _sharded(solve, args, devices) -> Explanation:
-    """The batch split across ``devices`` (a 1-D mesh), each solving its rows; rows are
-    independent, so the result equals one device's. The batch is padded to a multiple of
-    the device count with copies of its first row, dropped afterwards."""
-    tree, states, target = args[:3]
-    B, count = states.shape[0], len(devices)
-    pad = -B % count
+    devices = tuple(jax.local_devices() if devices is None else devices)
+    if len(devices) == 1 or (devices_default and B < len(devices) * state_chunk):
+        return _explain(*args, **static)  # small batches: splitting costs more than it saves
+    # Split the batch across the devices; rows are independent, so the result equals one
+    # device's. The batch is padded to a multiple of the device count, then cut back.
+    pad = -B % len(devices)
     pad_rows = lambda a: None if a is None else jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)])
-    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-    rows, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
-    specs = (whole, rows, None if target is None else rows) + (whole,) * (len(args) - 3)
-    # check_vma off: the solver's loops start from constants that are not per-shard typed.
-    run = jax.shard_map(solve, mesh=mesh, in_specs=specs, out_specs=rows, check_vma=False)
+    run = _sharded_program(devices, target is not None, **static)
     result = run(tree, pad_rows(states), pad_rows(target), *args[3:])
     return jax.tree_util.tree_map(lambda a: a[:B], result)
+
+
+@functools.lru_cache(maxsize=32)
+def _sharded_program(devices: tuple, has_target: bool, **static):
+    """_explain over a 1-D mesh of ``devices``, compiled once per options and devices."""
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    rows, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
+    specs = (whole, rows, rows if has_target else None) + (whole,) * 5
+    # check_vma off: the solver's loops start from constants that are not per-shard typed.
+    return jax.jit(jax.shard_map(functools.partial(_explain, **static), mesh=mesh,
+                                 in_specs=specs, out_specs=rows, check_vma=False))
 
 
 @functools.partial(jax.jit, static_argnames=(
