@@ -278,8 +278,6 @@ def pendulum_input_bounds(view, tree):
 
 
 def prepare_pendulum(config: dict, progress=None) -> Job:
-    from lmtcfe_jax.fidelity import FidelityReport
-
     c = _common(config)
     view_name = _choice("view", c["view"], ("xy", "theta"))
     feas = _choice("feasibility", c["feasibility"], ("auto", "none", "circle"))
@@ -305,12 +303,7 @@ def prepare_pendulum(config: dict, progress=None) -> Job:
     if c["mode"] == "target":
         kwargs["target"] = (target if target is not None
                             else pendulum_targets(np.asarray(black_box(states)), shift))
-    fidelity = None
-    if "fidelity" in meta:
-        try:
-            fidelity = FidelityReport.from_dict(meta["fidelity"])
-        except (TypeError, ValueError):
-            fidelity = None
+    fidelity = _fidelity_report(meta)
 
     def summary_extra(result):
         share = feasible_share(view, result)
@@ -490,7 +483,6 @@ def load_docking(policy_path=None, surrogate_path=None):
 
 def prepare_docking(config: dict, progress=None) -> Job:
     from lmtcfe_jax.envs.vessel import ACTION_NAMES, ACTION_UNITS
-    from lmtcfe_jax.fidelity import FidelityReport
 
     c = _common(config)
     target = _target(c["target"], 5)
@@ -522,12 +514,7 @@ def prepare_docking(config: dict, progress=None) -> Job:
     if c["mode"] == "target":
         kwargs["target"] = (target if target is not None
                             else docking_targets(np.asarray(black_box(states)), thruster, shift))
-    fidelity = None
-    if "fidelity" in meta:
-        try:
-            fidelity = FidelityReport.from_dict(meta["fidelity"])
-        except (TypeError, ValueError):
-            fidelity = None
+    fidelity = _fidelity_report(meta)
     output_names = list(meta.get("output_names", ACTION_NAMES))
     output_units = list(meta.get("output_units", ACTION_UNITS))
 
@@ -636,3 +623,14 @@ __all__ = ["APPLICATIONS", "Application", "ConfigError", "DEFAULT_APPLICATION", 
            "PENDULUM_DEFAULTS", "SYNTHETIC_DEFAULTS", "circle_residual", "feasible_share",
            "get", "load_pendulum", "on_policy_states", "pendulum_input_bounds",
            "pendulum_targets"]
+
+
+def _fidelity_report(meta: dict):
+    """The FidelityReport saved with a surrogate, or None where it is absent or unreadable."""
+    from lmtcfe_jax.fidelity import FidelityReport
+
+    try:
+        return FidelityReport.from_dict(meta["fidelity"]) if "fidelity" in meta else None
+    except (TypeError, ValueError):
+        return None
+
