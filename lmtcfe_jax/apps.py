@@ -64,7 +64,6 @@ class Job:
     output_names: list[str]
     output_units: list[str]
     fidelity: Any = None                     # FidelityReport of the surrogate
-    info: dict[str, Any] = dataclasses.field(default_factory=dict)
     summary_extra: Callable[[Explanation], dict] | None = None
     arrays_extra: Callable[[Explanation], dict] | None = None
     figure: Callable[[Explanation, str], Any] | None = None
@@ -331,7 +330,6 @@ def prepare_pendulum(config: dict, progress=None) -> Job:
                feature_names=list(view.feature_names), feature_units=list(view.feature_units),
                output_names=list(meta.get("output_names", ["torque"])),
                output_units=list(meta.get("output_units", ["N·m"])), fidelity=fidelity,
-               info={"view": view_name, "feasibility": feas},
                summary_extra=summary_extra, arrays_extra=arrays_extra,
                figure=figure if figure_states > 0 else None,
                output_phrases=[f"the {name}" for name in meta.get("output_names", ["torque"])])
@@ -565,7 +563,6 @@ def prepare_docking(config: dict, progress=None) -> Job:
                tree=tree, states=states, black_box=black_box, explain_kwargs=kwargs,
                feature_names=list(view.feature_names), feature_units=list(view.feature_units),
                output_names=output_names, output_units=output_units, fidelity=fidelity,
-               info={"immutable_obstacle": c["immutable_obstacle"]},
                summary_extra=summary_extra, arrays_extra=arrays_extra,
                figure=figure if figure_states > 0 else None, tables=tables)
 
@@ -576,17 +573,13 @@ class Application:
     name: str
     defaults: dict
     prepare: Callable[..., Job]
-    config_hint: str
     file_sections: tuple[str, ...] | None = None   # a file's sections; settings in "explain"
 
 
 APPLICATIONS = {
-    "pendulum": Application("pendulum", PENDULUM_DEFAULTS, prepare_pendulum,
-                            "configs/pendulum.yaml (section explain:)", PENDULUM_FILE_SECTIONS),
-    "synthetic": Application("synthetic", SYNTHETIC_DEFAULTS, prepare_synthetic,
-                             "configs/synthetic.yaml"),
-    "docking": Application("docking", DOCKING_DEFAULTS, prepare_docking,
-                           "configs/docking.yaml (section explain:)", DOCKING_FILE_SECTIONS),
+    "pendulum": Application("pendulum", PENDULUM_DEFAULTS, prepare_pendulum, PENDULUM_FILE_SECTIONS),
+    "synthetic": Application("synthetic", SYNTHETIC_DEFAULTS, prepare_synthetic),
+    "docking": Application("docking", DOCKING_DEFAULTS, prepare_docking, DOCKING_FILE_SECTIONS),
 }
 DEFAULT_APPLICATION = "pendulum"
 

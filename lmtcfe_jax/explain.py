@@ -201,9 +201,9 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     # Split the batch across the devices; rows are independent, so the result equals one
     # device's. The batch is padded to a multiple of the device count, then cut back.
     pad = -B % len(devices)
-    pad_rows = lambda a: None if a is None else jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)])
     run = _sharded_program(devices, target is not None, **static)
-    result = run(tree, pad_rows(states), pad_rows(target), *args[3:])
+    result = run(tree, _pad_rows(states, pad), None if target is None else _pad_rows(target, pad),
+                 *args[3:])
     return jax.tree_util.tree_map(lambda a: a[:B], result)
 
 

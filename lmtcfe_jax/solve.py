@@ -461,8 +461,11 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
         starts = (corner, vertex, nearest)
     elif p.e0.shape[0] == 1 and not output_bounded:
         exact = lambda q: single_output_target(q, wts)
-        return subset_enumeration(p, wts, exact) if sparse and m <= opts.max_enumeration_dim else (
-            exact(p) if not sparse else proximal_gradient(p, wts, curvature, exact(p), opts, False, True))
+        if not sparse:
+            return exact(p)
+        if m <= opts.max_enumeration_dim:
+            return subset_enumeration(p, wts, exact)
+        return proximal_gradient(p, wts, curvature, exact(p), opts, False, True)
     elif sparse and m <= opts.max_subset_dim:
         # Exact L0: the convex problem (proximal gradient + active set) per support.
         convex = lambda q: proximal_gradient(q, wts, curvature, jnp.clip(q.x, q.lower, q.upper),
@@ -475,8 +478,9 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
         starts = (nearest,)
     candidates = [proximal_gradient(p, wts, curvature, s, opts, output_bounded, sparse)
                   for s in starts]
-    if contrast or sparse:
-        candidates.extend(starts[:1] if contrast else starts[1:])
+    # Starts that are solutions in their own right stay in the running: the polytope
+    # corner (contrast) and the L1 optimum (target with L0).
+    candidates.extend(starts[:1] if contrast else starts[1:])
     scores = jnp.stack([_penalised(p, wts, c) for c in candidates])
     return jnp.stack(candidates)[jnp.argmin(scores)]
 
