@@ -83,6 +83,24 @@ class CompileEvents:
         return out
 
 
+def library_info() -> dict:
+    """Which lmtcfe_jax ran: its path, the commit of the git tree it lives in and whether
+    lmtcfe_jax/ differs from that commit (others may be editing the working tree)."""
+    import subprocess
+    import lmtcfe_jax
+    pkg = os.path.dirname(os.path.abspath(lmtcfe_jax.__file__))
+    info = {"path": pkg, "commit": None, "modified": None}
+    try:
+        git = ["git", "-C", os.path.dirname(pkg)]
+        info["commit"] = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True,
+                                        check=True).stdout.strip()
+        info["modified"] = bool(subprocess.run(git + ["status", "--porcelain", "--", pkg],
+                                               capture_output=True, text=True, check=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return info
+
+
 def load() -> list[float]:
     return [round(v, 2) for v in os.getloadavg()]
 
@@ -227,7 +245,9 @@ def _fmt(v, digits=0):
 def write_markdown(rows, path, meta):
     lines = ["# explain(..., candidates=\"all\") scaling", "",
              f"`{meta['command']}` — {meta['device']} ({meta['cpu_count']} CPU cores, "
-             f"{meta['machine']}), JAX {meta['jax']}, float32. Load average (1, 5, 15 min) "
+             f"{meta['machine']}), JAX {meta['jax']}, lmtcfe_jax at commit "
+             f"{(meta['library']['commit'] or '?')[:10]}"
+             f"{' with local changes' if meta['library']['modified'] else ''}, float32. Load average (1, 5, 15 min) "
              f"{meta['load_avg_start']} at the start, {meta['load_avg_end']} at the end; "
              f"total {meta['total_s']:.0f} s. states/s: best of the repeated calls, compile "
              "excluded; first call: compile + trace + one run; compile: XLA backend compile.",
@@ -336,7 +356,8 @@ def main(argv=None):
     events = CompileEvents()
     meta = {"command": " ".join(["python benchmarks/scaling.py"] + (sys.argv[1:] if argv is None else list(argv))),
             "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
-            "machine": platform.machine(), "jax": jax.__version__, "load_avg_start": load()}
+            "machine": platform.machine(), "jax": jax.__version__, "library": library_info(),
+            "load_avg_start": load()}
     t0 = time.perf_counter()
     rows = []
     for i, s in enumerate(sweeps):
