@@ -90,6 +90,7 @@ explain:                     # `lmtcfe explain docking [--config configs/docking
   alpha: 1.0
   beta: 1.0
   sparsity: 0.0
+  correction_rounds: 0   # rounds re-solving each counterfactual's leaf with its model shifted onto the black box
   seed: 0
   policy: null               # policy file; null: the shipped one
   surrogate: null            # tree file (FlatTree.save); null: the shipped one

@@ -50,6 +50,7 @@ explain:                     # `lmtcfe explain pendulum [--config configs/pendul
   alpha: 1.0
   beta: 1.0
   sparsity: 0.0
+  correction_rounds: 0   # rounds re-solving each counterfactual's leaf with its model shifted onto the black box
   seed: 0                    # of the on-policy rollouts
   episode_length: 200
   policy: null               # policy file; null: the shipped one

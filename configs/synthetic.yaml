@@ -12,6 +12,7 @@ candidates: all      # all | number of leaves from the ordering
 alpha: 1.0
 beta: 1.0
 sparsity: 0.0
+correction_rounds: 0   # rounds re-solving each counterfactual's leaf with its model shifted onto the black box
 seed: 0
 examples: 3          # explanations printed in words
 out: null            # directory for results.npz and summary.json

@@ -140,6 +140,7 @@ def _common(config: dict) -> dict:
     c["candidates"] = _candidates(c["candidates"])
     for key in ("alpha", "beta", "sparsity"):
         c[key] = _float(key, c[key], 0.0)
+    c["correction_rounds"] = _int("correction_rounds", c["correction_rounds"], 0)
     c["seed"] = _int("seed", c["seed"], 0)
     c["examples"] = _int("examples", c["examples"], 0)
     c["out"] = _optional_str("out", c["out"])
@@ -150,8 +151,8 @@ def _common(config: dict) -> dict:
 SYNTHETIC_DEFAULTS = {
     "features": 4, "outputs": 2, "leaves": 128, "fit_rounds": 2, "fit_samples": 20000,
     "states": 4096, "mode": "contrast", "target": None, "num_explanations": 1,
-    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "seed": 0,
-    "examples": 3, "out": None,
+    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0,
+    "seed": 0, "examples": 3, "out": None,
 }
 
 
@@ -192,8 +193,8 @@ def prepare_synthetic(config: dict, progress=None) -> Job:
 PENDULUM_DEFAULTS = {
     "view": "xy", "states": 10000, "mode": "contrast", "target": None, "target_shift": 0.5,
     "target_tolerance": 0.05, "feasibility": "auto", "output_bounds": None, "num_explanations": 1,
-    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "seed": 0,
-    "episode_length": 200, "policy": None, "surrogate": None, "examples": 3,
+    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0,
+    "seed": 0, "episode_length": 200, "policy": None, "surrogate": None, "examples": 3,
     "figure_states": 6, "out": "lmtcfe_out/pendulum_{view}_{mode}",
 }
 # Top-level sections of configs/pendulum.yaml that belong to the training and fitting
@@ -268,9 +269,10 @@ def load_pendulum(view_name: str, policy_path=None, surrogate_path=None):
     return view, policy, tree, meta or {}
 
 
-def pendulum_input_bounds(view, tree):
-    """The view's bounds intersected with the tree's data bounds (in the xy view, the data
-    bounds, which lie inside [−1, 1]²×[−8, 8])."""
+def view_input_bounds(view, tree):
+    """Input bounds of explanations: the view's physical bounds intersected with the data
+    the surrogate was fitted on (in the pendulum's xy view, the data bounds, which lie
+    inside [−1, 1]²×[−8, 8])."""
     lo = np.maximum(np.asarray(view.lower, np.float32), np.asarray(tree.data_lower, np.float32))
     hi = np.minimum(np.asarray(view.upper, np.float32), np.asarray(tree.data_upper, np.float32))
     return lo, hi
@@ -294,7 +296,7 @@ def prepare_pendulum(config: dict, progress=None) -> Job:
     _say(progress, f"rolling out the policy for {c['states']} on-policy states")
     states = on_policy_states(policy, view, c["states"], c["seed"], episode_length)
     kwargs = _explain_kwargs(c, black_box)
-    kwargs.update(input_bounds=pendulum_input_bounds(view, tree), target_tolerance=tol)
+    kwargs.update(input_bounds=view_input_bounds(view, tree), target_tolerance=tol)
     if projection is not None:
         kwargs["feasibility"] = projection
     if c["output_bounds"] is not None:
@@ -455,7 +457,7 @@ DOCKING_DEFAULTS = {
     "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False,
     "output_bounds": None,
     "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
-    "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
+    "correction_rounds": 0, "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
     "out": "lmtcfe_out/docking_{mode}",
 }
 DOCKING_FILE_SECTIONS = ("seed", "env", "episode_length", "harbour", "network",
@@ -498,9 +500,7 @@ def prepare_docking(config: dict, progress=None) -> Job:
     _say(progress, f"rolling out the docking policy for {c['states']} on-policy states")
     states = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
     kwargs = _explain_kwargs(c, black_box)
-    lo = np.maximum(np.asarray(view.lower, np.float32), np.asarray(tree.data_lower, np.float32))
-    hi = np.minimum(np.asarray(view.upper, np.float32), np.asarray(tree.data_upper, np.float32))
-    kwargs.update(input_bounds=(lo, hi), target_tolerance=tol)
+    kwargs.update(input_bounds=view_input_bounds(view, tree), target_tolerance=tol)
     if c["immutable_obstacle"]:
         kwargs["immutable"] = [3, 4]
     if c["output_bounds"] is not None:
@@ -593,7 +593,7 @@ def get(name: str) -> Application:
 def _explain_kwargs(c: dict, black_box) -> dict:
     return dict(mode=c["mode"], black_box=black_box, candidates=c["candidates"],
                 num_explanations=c["num_explanations"], alpha=c["alpha"], beta=c["beta"],
-                sparsity=c["sparsity"])
+                sparsity=c["sparsity"], correction_rounds=c["correction_rounds"])
 
 
 def _quiet_brax_import():
@@ -614,7 +614,7 @@ __all__ = ["APPLICATIONS", "Application", "ConfigError", "DEFAULT_APPLICATION", 
            "Job", "docking_obstacle_observations", "docking_pose", "docking_pose_feasibility",
            "docking_sampler", "docking_targets", "load_docking",
            "PENDULUM_DEFAULTS", "SYNTHETIC_DEFAULTS", "circle_residual", "feasible_share",
-           "get", "load_pendulum", "on_policy_states", "pendulum_input_bounds",
+           "get", "load_pendulum", "on_policy_states", "view_input_bounds",
            "pendulum_targets"]
 
 

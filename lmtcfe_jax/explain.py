@@ -5,7 +5,8 @@ Pipeline, each step a pure function over arrays::
     states ─▶ reference output (black box or tree) ─▶ candidate leaves (ordering)
            ─▶ per-leaf lower bounds, sorted ─▶ solve leaves in chunks until no
               remaining leaf can beat the k-th best (branch and bound, exact)
-           ─▶ top-k distinct leaves by J ─▶ black-box verification ─▶ Explanation
+           ─▶ top-k distinct leaves by J ─▶ black-box verification
+           ─▶ (optional) black-box correction rounds ─▶ Explanation
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import numpy as np
 
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (CHANGE_TOLERANCE, Constraints, LeafProblem, Weights,
-                                feasible_box, leaf_problem, lower_bounds, objective)
+                                feasible_box, leaf_problem, lower_bounds, objective,
+                                objective_of_error)
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, output_bounds_met, solve_leaf
 from lmtcfe_jax.tree import FlatTree
 
@@ -51,7 +53,9 @@ class Explanation:
         x_cf is within ``target_tolerance`` output scales of the target in every output
         (inside the output bounds when those are given), else None.
       leaf: (B, k) int32 leaf of each counterfactual.
-      objective: (B, k) J of each counterfactual.
+      objective: (B, k) J of each counterfactual, with the tree's output at x_cf.
+      objective_black_box: (B, k) J with the black box's output at x_cf in place of the
+        tree's, or None without a black box.
       valid: (B, k) bool.
       changed: (B, k, m) bool, features that changed.
       status: (B,) int32, a :class:`Status`.
@@ -68,6 +72,7 @@ class Explanation:
     target_met: jax.Array | None
     leaf: jax.Array
     objective: jax.Array
+    objective_black_box: jax.Array | None
     valid: jax.Array
     changed: jax.Array
     status: jax.Array
@@ -87,7 +92,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             num_explanations: int = 1, candidates: int | str = "all", ordering: str = "tree",
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
-            feasibility=None, target_tolerance: float = 0.05, state_chunk: int = 64,
+            feasibility=None, target_tolerance: float = 0.05, correction_rounds: int = 0,
+            state_chunk: int = 64,
             leaf_chunk: int = 8, solver: SolverOptions = SolverOptions(),
             devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
@@ -125,6 +131,13 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         :class:`lmtcfe_jax.feasibility.UnitCircle`), applied at every solver step; a
         counterfactual must satisfy it to 1e-4 (its ``residual``).
       target_tolerance: in output scales, for ``target_met``.
+      correction_rounds: rounds of black-box correction (needs ``black_box``). Each round
+        re-solves every counterfactual's leaf problem with the leaf's linear model shifted
+        by the black box's residual at the counterfactual (so the model agrees with the
+        black box there), and keeps the new point only where ``objective_black_box``
+        falls. It corrects for the surrogate's error where it matters; ``objective`` is
+        then no longer the tree's optimum. The k explanations are ordered by
+        ``objective_black_box``.
       state_chunk: states solved together (memory and straggler control).
       leaf_chunk: leaves solved per branch-and-bound step.
       solver: :class:`SolverOptions`.
@@ -175,6 +188,11 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         raise TypeError(f"expected feasibility to have project(), residual() and tighten(), got {type(feasibility).__name__}")
     if black_box is not None and not callable(black_box):
         raise TypeError(f"expected black_box to be a callable (B, m) -> (B, n), got {type(black_box).__name__}")
+    if not (isinstance(correction_rounds, (int, np.integer)) and not isinstance(correction_rounds, bool)
+            and correction_rounds >= 0):
+        raise ValueError(f"expected correction_rounds to be an int >= 0, got {correction_rounds!r}")
+    if correction_rounds and black_box is None:
+        raise ValueError("correction_rounds corrects the surrogate with the black box: pass black_box")
 
     in_lower, in_upper = _bounds("input_bounds", input_bounds, m, tree.data_lower, tree.data_upper)
     if mode == "contrast" and _is_concrete(in_lower) and not (
@@ -192,7 +210,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
         sparse=sparsity > 0, feasibility=feasibility, num_explanations=int(num_explanations),
         num_candidates=num_candidates, ordering=ordering, target_tolerance=float(target_tolerance),
-        state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
+        correction_rounds=int(correction_rounds), state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
     args = (tree, states, target, cons, f_scale, o_scale,
             jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity))
     devices = tuple(jax.local_devices() if devices is None else devices)
@@ -220,10 +238,11 @@ def _sharded_program(devices: tuple, has_target: bool, **static):
 
 @functools.partial(jax.jit, static_argnames=(
     "black_box", "contrast", "output_bounded", "sparse", "feasibility", "num_explanations", "num_candidates",
-    "ordering", "target_tolerance", "state_chunk", "leaf_chunk", "solver"))
+    "ordering", "target_tolerance", "correction_rounds", "state_chunk", "leaf_chunk", "solver"))
 def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
              black_box, contrast, output_bounded, sparse, feasibility, num_explanations,
-             num_candidates, ordering, target_tolerance, state_chunk, leaf_chunk, solver) -> Explanation:
+             num_candidates, ordering, target_tolerance, correction_rounds, state_chunk, leaf_chunk,
+             solver) -> Explanation:
     B, m = states.shape
     wts = Weights(feature=1.0 / feature_scale, output=1.0 / output_scale ** 2,
                   change_tol=CHANGE_TOLERANCE * feature_scale, quadratic=quadratic,
@@ -254,19 +273,26 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
                        jnp.where(valid[:, 0], Status.OK,
                                  jnp.where(any_feasible & contrast, Status.NO_IMPROVEMENT,
                                            Status.INFEASIBLE))).astype(jnp.int32)
+    y_cf_bb = gap = met = j_bb = None
+    if black_box is not None:
+        y_cf_bb = _black_box_at(black_box, x_cf, valid, x, tree.num_outputs)
+    if correction_rounds:
+        correct = functools.partial(
+            _correct_chunk, tree, black_box=black_box, rounds=correction_rounds, cons=cons, wts=wts,
+            curvature=curvature, solver=solver, contrast=contrast, output_bounded=output_bounded,
+            sparse=sparse, feasibility=feasibility)
+        x_cf, leaf, valid, y_cf_bb = _map_chunks(correct, (x, r, x_cf, leaf, valid, y_cf_bb), state_chunk)
     nan = jnp.float32(jnp.nan)
     x_cf = jnp.where(valid[..., None], x_cf, nan)
     leaf = jnp.where(valid, leaf, -1)
-    obj = jnp.where(valid, obj, jnp.inf)
     y_cf_tree = jnp.where(valid[..., None], tree.predict_leaf(x_cf, jnp.maximum(leaf, 0)), nan)
+    if correction_rounds:  # the points moved: J under the tree where they are now
+        obj = objective_of_error(x_cf - x[:, None, :], y_cf_tree - r[:, None, :], wts)
+    obj = jnp.where(valid, obj, jnp.inf)
     changed = valid[..., None] & (jnp.abs(x_cf - states[:, None, :]) > wts.change_tol)
-
-    y_cf_bb = gap = met = None
     if black_box is not None:
-        k = num_explanations
-        safe = jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(B * k, m)
-        y_cf_bb = _call_black_box(black_box, safe, tree.num_outputs).reshape(B, k, -1)
         y_cf_bb = jnp.where(valid[..., None], y_cf_bb, nan)
+        j_bb = jnp.where(valid, objective_of_error(x_cf - x[:, None, :], y_cf_bb - r[:, None, :], wts), jnp.inf)
         gap = jnp.abs(y_cf_tree - y_cf_bb)
         if not contrast:
             if output_bounded:
@@ -277,7 +303,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
             met = valid & jnp.all(inside, axis=-1)
     return Explanation(
         x_cf=x_cf, y_cf_tree=y_cf_tree, y_cf_black_box=y_cf_bb, fidelity_gap=gap,
-        target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, valid=valid,
+        target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, objective_black_box=j_bb, valid=valid,
         changed=changed, status=status, states=states, state_leaf=state_leaf, reference_output=y_ref,
         target=None if contrast else target)
 
@@ -334,23 +360,13 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
         remaining, best_j, best_x, best_leaf, active = carry
         neg_bound, pos = jax.lax.top_k(-remaining, P)                 # (S, P)
         leaves = jnp.take_along_axis(cand, pos, axis=1)
-        sub: LeafProblem = problems(tree, leaves, x, r, cons)
-        if feasibility is not None:
-            tight_lower, tight_upper = feasibility.tighten(sub.lower, sub.upper)
-            sub = sub._replace(lower=tight_lower, upper=tight_upper,
-                               feasible=sub.feasible & jnp.all(tight_lower <= tight_upper, axis=-1))
+        sub = _tightened(problems(tree, leaves, x, r, cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])
-        if feasibility is not None:
-            ok_feasible = jnp.all(jnp.isfinite(x_new), axis=-1) & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
-            x_new = jnp.where(ok_feasible[..., None], x_new, sub.x)
+        usable = _usable(sub, x_new, x, wts, contrast, feasibility)
+        x_new = jnp.where(usable[..., None], x_new, sub.x)
         j = jax.vmap(jax.vmap(objective, (0, 0, None)), (0, 0, None))(sub, x_new, wts)
-        e = sub.e0 + jnp.einsum("spnm,spm->spn", sub.coef, x_new - sub.x)
-        met = jax.vmap(jax.vmap(output_bounds_met, (0, None, 0)), (0, None, 0))(sub, wts, e)
-        ok = sub.feasible & jnp.isfinite(neg_bound) & met
-        if feasibility is not None:
-            ok = ok & ok_feasible
+        ok = sub.feasible & jnp.isfinite(neg_bound) & usable
         if contrast:
-            ok = ok & jnp.any(jnp.abs(x_new - x[:, None, :]) > wts.change_tol, axis=-1)
             ok = ok & (j < ceiling[:, None])
         j = jnp.where(ok & active[:, None], j, jnp.inf)
         neg, top = jax.lax.top_k(-jnp.concatenate([best_j, j], axis=1), k)
@@ -367,6 +383,70 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
             jnp.full((S, k), -1, jnp.int32), first < ceiling)
     _, best_j, best_x, best_leaf, _ = jax.lax.while_loop(cond, body, init)
     return best_x, best_leaf, best_j, jnp.isfinite(first)
+
+
+def _tightened(sub: LeafProblem, feasibility) -> LeafProblem:
+    """Leaf problems with their boxes tightened to the feasibility set's bounding box."""
+    if feasibility is None:
+        return sub
+    lower, upper = feasibility.tighten(sub.lower, sub.upper)
+    return sub._replace(lower=lower, upper=upper,
+                        feasible=sub.feasible & jnp.all(lower <= upper, axis=-1))
+
+
+def _usable(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
+    """Solver points (S, P, m) that meet the output bounds and the feasibility projection
+    and, in contrast mode, change a feature: (S, P) bool."""
+    e = sub.e0 + jnp.einsum("spnm,spm->spn", sub.coef, x_new - sub.x)
+    ok = jax.vmap(jax.vmap(output_bounds_met, (0, None, 0)), (0, None, 0))(sub, wts, e)
+    ok = ok & jnp.all(jnp.isfinite(x_new), axis=-1)
+    if feasibility is not None:
+        ok = ok & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
+    if contrast:
+        ok = ok & jnp.any(jnp.abs(x_new - x[:, None, :]) > wts.change_tol, axis=-1)
+    return ok
+
+
+def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, cons, wts, curvature,
+                   solver, contrast, output_bounded, sparse, feasibility):
+    """Black-box correction of S states' k counterfactuals (see ``correction_rounds``).
+    x: (S, m), r: (S, n), x_cf: (S, k, m), leaf, valid: (S, k), y_bb: (S, k, n) the black
+    box at x_cf. Returns x_cf, leaf, valid, y_bb, best first by the black-box objective."""
+    leaf_safe = jnp.maximum(leaf, 0)
+    per_slot = jax.vmap(leaf_problem, (None, 0, None, None, None))
+    sub = _tightened(jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, leaf_safe, x, r, cons), feasibility)
+    solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
+                                  output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
+    solve = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))
+
+    def black_box_objective(z, y):
+        return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
+
+    def one_round(carry, _):
+        x_cf, y_bb, j_bb = carry
+        shifted = sub._replace(e0=sub.e0 + y_bb - tree.predict_leaf(x_cf, leaf_safe))
+        x_new = solve(shifted, wts, curvature[leaf_safe])
+        usable = valid & _usable(shifted, x_new, x, wts, contrast, feasibility)
+        x_new = jnp.where(usable[..., None], x_new, x_cf)
+        y_new = _black_box_at(black_box, x_new, valid, x, r.shape[1])
+        j_new = jnp.where(usable, black_box_objective(x_new, y_new), jnp.inf)
+        better = j_new < j_bb
+        return (jnp.where(better[..., None], x_new, x_cf), jnp.where(better[..., None], y_new, y_bb),
+                jnp.minimum(j_new, j_bb)), None
+
+    init = (x_cf, y_bb, black_box_objective(x_cf, y_bb))
+    (x_cf, y_bb, j_bb), _ = jax.lax.scan(one_round, init, None, length=rounds)
+    order = jnp.argsort(j_bb, axis=1)
+    pick = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
+    return pick(x_cf), pick(leaf), pick(valid), pick(y_bb)
+
+
+def _black_box_at(black_box, x_cf, use, x, n):
+    """The black box at x_cf (B, k, m) where ``use`` (B, k), at the state x (B, m) elsewhere
+    (so it never sees a placeholder): (B, k, n)."""
+    B, k, m = x_cf.shape
+    safe = jnp.where(use[..., None], x_cf, x[:, None, :]).reshape(B * k, m)
+    return _call_black_box(black_box, safe, n).reshape(B, k, n)
 
 
 def _pad_rows(a, pad):

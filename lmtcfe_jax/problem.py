@@ -95,10 +95,16 @@ def leaf_problem(tree: FlatTree, leaf: jax.Array, x: jax.Array, r: jax.Array,
 def objective(p: LeafProblem, x_new: jax.Array, wts: Weights) -> jax.Array:
     """J at ``x_new`` for one leaf problem (unbatched): () float32."""
     dx = x_new - p.x
-    e = p.e0 + p.coef @ dx
+    return objective_of_error(dx, p.e0 + p.coef @ dx, wts)
+
+
+def objective_of_error(dx: jax.Array, e: jax.Array, wts: Weights) -> jax.Array:
+    """J of a move ``dx`` (..., m) whose output misses the reference by ``e`` (..., n),
+    whichever model gives the output: (...)."""
     changed = jnp.abs(dx) > wts.change_tol
-    return (jnp.sum(wts.feature * jnp.abs(dx)) + wts.quadratic * jnp.sum(wts.output * e * e)
-            + wts.sparsity * jnp.sum(changed))
+    return (jnp.sum(wts.feature * jnp.abs(dx), axis=-1)
+            + wts.quadratic * jnp.sum(wts.output * e * e, axis=-1)
+            + wts.sparsity * jnp.sum(changed, axis=-1))
 
 
 def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,

@@ -39,6 +39,8 @@ def setup():
     (dict(feature_scale=[1.0, 0.0, 1.0]), ValueError, "feature_scale to be positive"),
     (dict(black_box="policy"), TypeError, "black_box to be a callable"),
     (dict(black_box=lambda x: x[:, :1] * jnp.ones((1, 3))), ValueError, r"black_box to map"),
+    (dict(correction_rounds=2), ValueError, "correction_rounds corrects the surrogate with the black box"),
+    (dict(correction_rounds=-1, black_box=lambda x: x[:, :2]), ValueError, "correction_rounds to be an int"),
 ])
 def test_malformed_calls_name_the_problem(setup, kwargs, error, match):
     _, tree, states = setup
@@ -99,3 +101,55 @@ def test_contrast_reference_is_the_black_box(setup):
     assert result.target_met is None and result.target is None
     ok = np.asarray(result.status) == Status.OK
     assert np.all(np.asarray(result.changed[ok, 0]).any(axis=1))
+
+
+def _black_box_objective(tree, states, target, x_cf, y, beta=1.0):
+    w, v = 1 / np.asarray(tree.feature_scale), 1 / np.asarray(tree.output_scale) ** 2
+    return np.sum(w * np.abs(x_cf - states), -1) + beta * np.sum(v * (y - target) ** 2, -1)
+
+
+def test_black_box_objective_is_the_objective_at_the_black_box(setup):
+    f, tree, states = setup
+    target = np.asarray(f(states)) + 0.2
+    result = explain(tree, states, mode="target", target=target, black_box=f)
+    x_cf = np.asarray(result.x_cf[:, 0])
+    expected = _black_box_objective(tree, states, target, x_cf, np.asarray(f(x_cf)))
+    np.testing.assert_allclose(np.asarray(result.objective_black_box[:, 0]), expected, rtol=1e-4, atol=1e-6)
+    assert explain(tree, states, mode="target", target=target).objective_black_box is None
+
+
+def test_correction_rounds_never_raise_the_black_box_objective(setup):
+    f, tree, states = setup
+    target = np.asarray(f(states)) + 0.3
+    kw = dict(mode="target", target=target, black_box=f, target_tolerance=0.02, num_explanations=2)
+    plain = explain(tree, states, **kw)
+    corrected = explain(tree, states, correction_rounds=3, **kw)
+    before = np.asarray(plain.objective_black_box)
+    after = np.asarray(corrected.objective_black_box)
+    assert np.all(after[:, 0] <= before[:, 0] + 1e-6)
+    assert np.all(np.diff(after, axis=1) >= 0)             # best first by the black box
+    x_cf = np.asarray(corrected.x_cf)
+    np.testing.assert_allclose(after, _black_box_objective(
+        tree, states[:, None], target[:, None], x_cf, np.asarray(f(x_cf.reshape(-1, M))).reshape(x_cf.shape[:2] + (N,))),
+        rtol=1e-4, atol=1e-6)
+    # Every point stays in its leaf and the tree's J is reported where it now is.
+    np.testing.assert_array_equal(np.asarray(tree.apply(x_cf[:, 0])), np.asarray(corrected.leaf[:, 0]))
+    assert np.asarray(corrected.target_met[:, 0]).sum() >= np.asarray(plain.target_met[:, 0]).sum()
+
+
+def test_one_correction_round_removes_a_constant_surrogate_error(setup):
+    """A black box equal to the tree plus a constant: after one round every counterfactual is
+    the exact optimum of the black box's problem in its leaf, which is the tree's problem
+    with the target moved by that constant."""
+    _, tree, states = setup
+    offset = jnp.asarray([0.15, -0.1])
+    black_box = lambda x: tree.predict(x) + offset
+    target = np.asarray(tree.predict(states)) + 0.3
+    corrected = explain(tree, states, mode="target", target=target, black_box=black_box, correction_rounds=1)
+    moved = explain(tree, states, mode="target", target=target - np.asarray(offset))
+    same_leaf = np.asarray(corrected.leaf[:, 0]) == np.asarray(moved.leaf[:, 0])
+    assert same_leaf.mean() > 0.5
+    np.testing.assert_allclose(np.asarray(corrected.objective_black_box[same_leaf, 0]),
+                               np.asarray(moved.objective[same_leaf, 0]), rtol=1e-4, atol=1e-5)
+    # The moved problem is the black box's problem over all leaves: nothing beats it.
+    assert np.all(np.asarray(moved.objective[:, 0]) <= np.asarray(corrected.objective_black_box[:, 0]) + 1e-4)

@@ -17,7 +17,7 @@ def theta_result():
     view, policy, tree, _ = apps.load_pendulum("theta")
     states = apps.on_policy_states(policy, view, 48, seed=1)
     return view, explain(tree, states, black_box=jax.jit(view.black_box(policy)),
-                         input_bounds=apps.pendulum_input_bounds(view, tree))
+                         input_bounds=apps.view_input_bounds(view, tree))
 
 
 def test_figures_leave_pyplot_alone(theta_result, tmp_path):
