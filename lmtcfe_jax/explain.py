@@ -131,12 +131,13 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         :class:`lmtcfe_jax.feasibility.UnitCircle`), applied at every solver step; a
         counterfactual must satisfy it to 1e-4 (its ``residual``).
       target_tolerance: in output scales, for ``target_met``.
-      correction_rounds: rounds of black-box correction (needs ``black_box``). Each round
-        re-solves every counterfactual's leaf problem with the leaf's linear model shifted
-        by the black box's residual at the counterfactual (so the model agrees with the
-        black box there), and keeps the new point only where ``objective_black_box``
-        falls. It corrects for the surrogate's error where it matters; ``objective`` is
-        then no longer the tree's optimum. The k explanations are ordered by
+      correction_rounds: rounds of black-box correction (needs a ``black_box`` that
+        ``jax.jacfwd`` can differentiate). Each round re-solves every counterfactual's leaf
+        problem, in the same leaf box, with the black box's linearisation at the
+        counterfactual (its output and Jacobian) in place of the leaf's linear model, and
+        keeps the new point only where ``objective_black_box`` falls: a Gauss-Newton
+        correction of the surrogate's error where it matters. ``objective`` is then no
+        longer the tree's optimum; the k explanations are ordered by
         ``objective_black_box``.
       state_chunk: states solved together (memory and straggler control).
       leaf_chunk: leaves solved per branch-and-bound step.
@@ -279,7 +280,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     if correction_rounds:
         correct = functools.partial(
             _correct_chunk, tree, black_box=black_box, rounds=correction_rounds, cons=cons, wts=wts,
-            curvature=curvature, solver=solver, contrast=contrast, output_bounded=output_bounded,
+            solver=solver, contrast=contrast, output_bounded=output_bounded,
             sparse=sparse, feasibility=feasibility)
         x_cf, leaf, valid, y_cf_bb = _map_chunks(correct, (x, r, x_cf, leaf, valid, y_cf_bb), state_chunk)
     nan = jnp.float32(jnp.nan)
@@ -407,9 +408,8 @@ def _usable(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
     return ok
 
 
-def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, cons, wts, curvature,
-                   solver, contrast, output_bounded, sparse, feasibility):
-    """Black-box correction of S states' k counterfactuals (see ``correction_rounds``).
+def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, cons, wts, solver, contrast, output_bounded, sparse, feasibility):
+    """Gauss-Newton correction of S states' k counterfactuals (see ``correction_rounds``).
     x: (S, m), r: (S, n), x_cf: (S, k, m), leaf, valid: (S, k), y_bb: (S, k, n) the black
     box at x_cf. Returns x_cf, leaf, valid, y_bb, best first by the black-box objective."""
     leaf_safe = jnp.maximum(leaf, 0)
@@ -418,17 +418,23 @@ def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, co
     solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
                                   output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
     solve = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))
+    S, k, m = x_cf.shape
+    n = r.shape[1]
+    jacobian = jax.vmap(jax.jacfwd(lambda z: _call_black_box(black_box, z[None], n)[0]))
 
     def black_box_objective(z, y):
         return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
 
     def one_round(carry, _):
         x_cf, y_bb, j_bb = carry
-        shifted = sub._replace(e0=sub.e0 + y_bb - tree.predict_leaf(x_cf, leaf_safe))
-        x_new = solve(shifted, wts, curvature[leaf_safe])
-        usable = valid & _usable(shifted, x_new, x, wts, contrast, feasibility)
+        slope = jacobian(jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(S * k, m))
+        linear = sub._replace(coef=slope.reshape(S, k, n, m),
+                              e0=y_bb - r[:, None, :] - jnp.einsum("sknm,skm->skn", slope.reshape(S, k, n, m),
+                                                                   x_cf - x[:, None, :]))
+        x_new = solve(linear, wts, leaf_curvature(slope, wts.output).reshape(S, k))
+        usable = valid & _usable(linear, x_new, x, wts, contrast, feasibility)
         x_new = jnp.where(usable[..., None], x_new, x_cf)
-        y_new = _black_box_at(black_box, x_new, valid, x, r.shape[1])
+        y_new = _black_box_at(black_box, x_new, valid, x, n)
         j_new = jnp.where(usable, black_box_objective(x_new, y_new), jnp.inf)
         better = j_new < j_bb
         return (jnp.where(better[..., None], x_new, x_cf), jnp.where(better[..., None], y_new, y_bb),
