@@ -32,7 +32,10 @@ class SolverOptions(NamedTuple):
 
     max_enumeration_dim: int = 6   # enumerate 3^m vertices up to this m
     search_sweeps: int = 4         # coordinate sweeps of vertex_search
-    iterations: int = 20           # proximal-gradient steps (per multiplier round with output bounds)
+    # Proximal-gradient steps (per multiplier round with output bounds). In target mode they
+    # warm-start the active-set method; with 20, docking-size leaves at beta = 10 ran out
+    # of active-set steps on 2% of states (J up to 5e-4 above SLSQP's); 100 matched it.
+    iterations: int = 100
     lagrangian_rounds: int = 3     # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
@@ -301,7 +304,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     w = wts.feature
     d_lower, d_upper = p.lower - p.x, p.upper - p.x
     weighted = p.coef * wts.output[:, None]                              # V C: (n, m)
-    hessian = 2 * wts.quadratic * (p.coef.T @ weighted) + 1e-9 * jnp.eye(m)
+    hessian = 2 * wts.quadratic * (p.coef.T @ weighted)
     grad0 = 2 * wts.quadratic * (weighted.T @ p.e0)                      # grad of f at d = 0
     e_tol = 1e-6 / jnp.sqrt(wts.output)
     finite_lo, finite_hi = jnp.isfinite(p.e_lower), jnp.isfinite(p.e_upper)
@@ -329,7 +332,14 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
                            jnp.concatenate([jnp.zeros((n, m)), jnp.eye(n)], axis=1))
         rhs = jnp.concatenate([jnp.where(pinned, d, -w * sign - grad0),
                                jnp.where(active, bound - p.e0, 0.0)])
-        solution = jnp.linalg.solve(jnp.concatenate([top, bottom], axis=0), rhs)
+        system = jnp.concatenate([top, bottom], axis=0)
+        # Factor once with a small ridge on the Hessian (the reduced Hessian is singular
+        # when more coordinates are free than there are outputs), then refine against the
+        # exact system so the ridge does not bias the step.
+        ridge = jnp.where(pinned, 0.0, 1e-6 * (1 + jnp.max(jnp.abs(jnp.diag(hessian)))))
+        factors = jax.scipy.linalg.lu_factor(system + jnp.diag(jnp.concatenate([ridge, jnp.zeros(n)])))
+        solution = jax.scipy.linalg.lu_solve(factors, rhs)
+        solution = solution + jax.scipy.linalg.lu_solve(factors, rhs - system @ solution)
         return solution[:m], solution[m:]
 
     def body(_, state):
