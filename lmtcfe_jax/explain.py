@@ -328,62 +328,80 @@ def _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
 
 def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanations,
                  leaf_chunk, solver, contrast, output_bounded, sparse, feasibility):
-    """Branch and bound over the candidate leaves of S states at once. Each step solves,
-    per state, the ``leaf_chunk`` unsolved leaves of smallest lower bound on J; a state
-    stops when no unsolved leaf's bound beats its k-th best J (so the result equals
-    solving every candidate). x: (S, m), r: (S, n), cand: (S, K), j_self: (S,).
+    """Branch and bound over the candidate leaves of S states at once. The leaves of each
+    state are taken in order of their lower bound on J; a leaf stays open while its bound
+    is below the state's k-th best J. Each step solves S * ``leaf_chunk`` open (state,
+    leaf) pairs, dealt round-robin over the states with open leaves, so that a state with
+    many open leaves takes the slots others no longer need. The result equals solving
+    every candidate. x: (S, m), r: (S, n), cand: (S, K), j_self: (S,).
     Returns x_cf (S, k, m), leaf (S, k), J (S, k), any leaf feasible (S,)."""
     S, m = x.shape
-    k, P = num_explanations, min(leaf_chunk, cand.shape[1])
-    per_leaf = jax.vmap(leaf_problem, (None, 0, None, None, None))
-    problems = jax.vmap(per_leaf, (None, 0, 0, 0, None))
+    K = cand.shape[1]
+    k = num_explanations
+    slots = S * min(leaf_chunk, K)
+    depth = min(K, slots)             # the most leaves one state can take in a step
     boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
     lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
     if feasibility is not None:
         lower, upper = feasibility.tighten(lower, upper)
         feasible = feasible & jnp.all(lower <= upper, axis=-1)
-    if cand.shape[1] == tree.num_leaves:  # all leaves, in order: no per-state copies
+    if K == tree.num_leaves:  # all leaves, in order: no per-state copies
         coef, intercept = tree.coef, tree.intercept
     else:
         coef, intercept = tree.coef[cand], tree.intercept[cand]
     bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts)
+    order = jnp.argsort(bound, axis=1)
+    bound = jnp.take_along_axis(bound, order, axis=1)                    # ascending per state
+    cand = jnp.take_along_axis(cand, order, axis=1)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
+    problem = jax.vmap(leaf_problem, (None, 0, 0, 0, None))
     solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
                                   output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
-    solve = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))
-    rows = jnp.arange(S)[:, None]
+    solve = jax.vmap(solve_one, (0, None, 0))
+    objectives = jax.vmap(objective, (0, 0, None))
+    offsets = jnp.arange(depth)
+    state_ids = jnp.arange(S)
+
+    def open_leaves(best_j, taken):
+        threshold = jnp.minimum(best_j[:, k - 1], ceiling)
+        return jnp.sum(bound < threshold[:, None], axis=1) - taken       # (S,)
 
     def cond(carry):
-        return jnp.any(carry[-1])
+        return jnp.any(open_leaves(carry[0], carry[3]) > 0)
 
     def body(carry):
-        remaining, best_j, best_x, best_leaf, active = carry
-        neg_bound, pos = jax.lax.top_k(-remaining, P)                 # (S, P)
-        leaves = jnp.take_along_axis(cand, pos, axis=1)
-        sub = _tightened(problems(tree, leaves, x, r, cons), feasibility)
+        best_j, best_x, best_leaf, taken = carry
+        open_count = open_leaves(best_j, taken)
+        # Round-robin: every state's next open leaf, then every state's second, ...
+        key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None],
+                        jnp.iinfo(jnp.int32).max)
+        neg_key, flat = jax.lax.top_k(-key.reshape(-1), slots)
+        picked = neg_key > -jnp.iinfo(jnp.int32).max
+        owner, offset = flat // depth, flat % depth
+        position = jnp.minimum(taken[owner] + offset, K - 1)
+        leaves = cand[owner, position]
+        sub = _tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])
-        usable = _usable(sub, x_new, x, wts, contrast, feasibility)
-        x_new = jnp.where(usable[..., None], x_new, sub.x)
-        j = jax.vmap(jax.vmap(objective, (0, 0, None)), (0, 0, None))(sub, x_new, wts)
-        ok = sub.feasible & jnp.isfinite(neg_bound) & usable
-        if contrast:
-            ok = ok & (j < ceiling[:, None])
-        j = jnp.where(ok & active[:, None], j, jnp.inf)
-        neg, top = jax.lax.top_k(-jnp.concatenate([best_j, j], axis=1), k)
-        best_x = jnp.take_along_axis(jnp.concatenate([best_x, x_new], axis=1), top[..., None], axis=1)
-        best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, leaves], axis=1), top, axis=1)
-        best_j = -neg
-        remaining = remaining.at[rows, pos].set(jnp.inf)
-        threshold = jnp.minimum(best_j[:, k - 1], ceiling)
-        active = active & (jnp.min(remaining, axis=1) < threshold)
-        return remaining, best_j, best_x, best_leaf, active
+        usable = _usable(sub, x_new, x[owner], wts, contrast, feasibility)
+        x_new = jnp.where(usable[:, None], x_new, sub.x)
+        j = objectives(sub, x_new, wts)
+        ok = picked & sub.feasible & jnp.isfinite(bound[owner, position]) & usable & (j < ceiling[owner])
+        j = jnp.where(ok, j, jnp.inf)
+        # Each state's new solutions, merged with its k best.
+        new_j = jnp.full((S, depth), jnp.inf).at[owner, offset].min(j)
+        new_x = jnp.zeros((S, depth, m), x.dtype).at[owner, offset].set(x_new)
+        new_leaf = jnp.full((S, depth), -1, jnp.int32).at[owner, offset].set(leaves)
+        neg, top = jax.lax.top_k(-jnp.concatenate([best_j, new_j], axis=1), k)
+        best_x = jnp.take_along_axis(jnp.concatenate([best_x, new_x], axis=1), top[..., None], axis=1)
+        best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, new_leaf], axis=1), top, axis=1)
+        taken = taken + jnp.zeros(S, jnp.int32).at[owner].add(picked.astype(jnp.int32))
+        return -neg, best_x, best_leaf, taken
 
-    first = jnp.min(bound, axis=1)
-    init = (bound, jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype),
-            jnp.full((S, k), -1, jnp.int32), first < ceiling)
-    _, best_j, best_x, best_leaf, _ = jax.lax.while_loop(cond, body, init)
-    return best_x, best_leaf, best_j, jnp.isfinite(first)
+    init = (jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype),
+            jnp.full((S, k), -1, jnp.int32), jnp.zeros(S, jnp.int32))
+    best_j, best_x, best_leaf, _ = jax.lax.while_loop(cond, body, init)
+    return best_x, best_leaf, best_j, jnp.isfinite(bound[:, 0])
 
 
 def _tightened(sub: LeafProblem, feasibility) -> LeafProblem:
@@ -396,15 +414,17 @@ def _tightened(sub: LeafProblem, feasibility) -> LeafProblem:
 
 
 def _usable(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
-    """Solver points (S, P, m) that meet the output bounds and the feasibility projection
-    and, in contrast mode, change a feature: (S, P) bool."""
-    e = sub.e0 + jnp.einsum("spnm,spm->spn", sub.coef, x_new - sub.x)
-    ok = jax.vmap(jax.vmap(output_bounds_met, (0, None, 0)), (0, None, 0))(sub, wts, e)
-    ok = ok & jnp.all(jnp.isfinite(x_new), axis=-1)
+    """Solver points x_new (..., m) of the states x (..., m) that meet the output bounds and
+    the feasibility projection and, in contrast mode, change a feature: (...) bool."""
+    e = sub.e0 + jnp.einsum("...nm,...m->...n", sub.coef, x_new - sub.x)
+    met = output_bounds_met
+    for _ in range(x_new.ndim - 1):
+        met = jax.vmap(met, (0, None, 0))
+    ok = met(sub, wts, e) & jnp.all(jnp.isfinite(x_new), axis=-1)
     if feasibility is not None:
         ok = ok & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
     if contrast:
-        ok = ok & jnp.any(jnp.abs(x_new - x[:, None, :]) > wts.change_tol, axis=-1)
+        ok = ok & jnp.any(jnp.abs(x_new - x) > wts.change_tol, axis=-1)
     return ok
 
 
@@ -432,7 +452,7 @@ def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, co
                               e0=y_bb - r[:, None, :] - jnp.einsum("sknm,skm->skn", slope.reshape(S, k, n, m),
                                                                    x_cf - x[:, None, :]))
         x_new = solve(linear, wts, leaf_curvature(slope, wts.output).reshape(S, k))
-        usable = valid & _usable(linear, x_new, x, wts, contrast, feasibility)
+        usable = valid & _usable(linear, x_new, x[:, None, :], wts, contrast, feasibility)
         x_new = jnp.where(usable[..., None], x_new, x_cf)
         y_new = _black_box_at(black_box, x_new, valid, x, n)
         j_new = jnp.where(usable, black_box_objective(x_new, y_new), jnp.inf)
