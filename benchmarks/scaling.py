@@ -252,6 +252,10 @@ def write_markdown(rows, path, meta):
              f"total {meta['total_s']:.0f} s. states/s: best of the repeated calls, compile "
              "excluded; first call: compile + trace + one run; compile: XLA backend compile.",
              ""]
+    skipped = [r for r in rows if r.get("skipped")]
+    lines += [("Points skipped by the time budget: " + "; ".join(
+        f"{r['tree']} {r['mode']} at {r['x']:,} ({r['reason']})" for r in skipped)) if skipped
+        else "Points skipped by the time budget: none (every sweep ran to its largest size).", ""]
     titles = {"batch": "States/s against batch size",
               "leaves": "States/s against number of leaves",
               "dims": "States/s against input dimension"}
@@ -332,9 +336,9 @@ def main(argv=None):
     parser.add_argument("--sweeps", default=",".join(SWEEPS))
     parser.add_argument("--modes", default=None, help="default contrast,target (--quick: contrast)")
     parser.add_argument("--quick", action="store_true", help="smoke run: tiny trees, few points")
-    parser.add_argument("--repeats", type=int, default=3, help="at least this many timed calls")
-    parser.add_argument("--min-time", type=float, default=1.0, help="repeat until this many seconds")
-    parser.add_argument("--max-time", type=float, default=12.0,
+    parser.add_argument("--repeats", type=int, default=5, help="at least this many timed calls")
+    parser.add_argument("--min-time", type=float, default=2.0, help="repeat until this many seconds")
+    parser.add_argument("--max-time", type=float, default=30.0,
                         help="stop repeating after this many seconds (once 2 calls are done)")
     parser.add_argument("--max-repeats", type=int, default=200)
     parser.add_argument("--budget", type=float, default=1320.0,
