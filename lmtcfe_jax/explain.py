@@ -93,8 +93,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
             feasibility=None, target_tolerance: float = 0.05, correction_rounds: int = 0,
-            state_chunk: int = 64,
-            leaf_chunk: int = 8, solver: SolverOptions = SolverOptions(),
+            state_chunk: int = 32,
+            leaf_chunk: int = 2, solver: SolverOptions = SolverOptions(),
             devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
@@ -258,16 +258,16 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     r = jnp.where(finite[:, None], r, 0.0)
     curvature = leaf_curvature(tree.coef, wts.output)
 
-    cand = _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)
     # J(x) in its own leaf: a contrast counterfactual must beat it.
     self_e = tree.predict_leaf(x, state_leaf) - r
     j_self = jnp.where(contrast, quadratic * jnp.sum(wts.output * self_e * self_e, axis=1), jnp.inf)
 
     solve_chunk = functools.partial(
         _solve_chunk, tree, cons=cons, wts=wts, curvature=curvature,
-        num_explanations=num_explanations, leaf_chunk=leaf_chunk, solver=solver,
+        num_explanations=num_explanations, num_candidates=num_candidates, ordering=ordering,
+        leaf_chunk=leaf_chunk, solver=solver,
         contrast=contrast, output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
-    x_cf, leaf, obj, any_feasible = _map_chunks(solve_chunk, (x, r, cand, j_self), state_chunk)
+    x_cf, leaf, obj, any_feasible = _map_chunks(solve_chunk, (x, r, state_leaf, j_self), state_chunk)
 
     valid = jnp.isfinite(obj) & finite[:, None]
     status = jnp.where(~finite, Status.INVALID_INPUT,
@@ -326,20 +326,22 @@ def _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
     return idx.astype(jnp.int32)
 
 
-def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanations,
-                 leaf_chunk, solver, contrast, output_bounded, sparse, feasibility):
-    """Branch and bound over the candidate leaves of S states at once. The leaves of each
-    state are taken in order of their lower bound on J; a leaf stays open while its bound
-    is below the state's k-th best J. Each step solves S * ``leaf_chunk`` open (state,
-    leaf) pairs, dealt round-robin over the states with open leaves, so that a state with
-    many open leaves takes the slots others no longer need. The result equals solving
-    every candidate. x: (S, m), r: (S, n), cand: (S, K), j_self: (S,).
+def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_explanations,
+                 num_candidates, ordering, leaf_chunk, solver, contrast, output_bounded, sparse,
+                 feasibility):
+    """Branch and bound over the candidate leaves of S states at once. A state's leaf is
+    open while unsolved with a lower bound on J below the state's k-th best J. Each step
+    solves S * ``leaf_chunk`` open (state, leaf) pairs, each state's in order of bound,
+    dealt round-robin over the states with open leaves (up to 4 * ``leaf_chunk`` each), so
+    a state with many open leaves takes the slots others no longer need. The result equals
+    solving every candidate. x: (S, m), r: (S, n), state_leaf, j_self: (S,).
     Returns x_cf (S, k, m), leaf (S, k), J (S, k), any leaf feasible (S,)."""
     S, m = x.shape
+    cand = _candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)  # (S, K)
     K = cand.shape[1]
     k = num_explanations
     slots = S * min(leaf_chunk, K)
-    depth = min(K, slots)             # the most leaves one state can take in a step
+    depth = min(K, 4 * leaf_chunk)    # the most leaves one state takes in a step
     boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
     lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
     if feasibility is not None:
@@ -350,9 +352,6 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
     else:
         coef, intercept = tree.coef[cand], tree.intercept[cand]
     bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts)
-    order = jnp.argsort(bound, axis=1)
-    bound = jnp.take_along_axis(bound, order, axis=1)                    # ascending per state
-    cand = jnp.take_along_axis(cand, order, axis=1)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
     problem = jax.vmap(leaf_problem, (None, 0, 0, 0, None))
@@ -362,31 +361,31 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
     objectives = jax.vmap(objective, (0, 0, None))
     offsets = jnp.arange(depth)
     state_ids = jnp.arange(S)
+    never = jnp.iinfo(jnp.int32).max
 
-    def open_leaves(best_j, taken):
-        threshold = jnp.minimum(best_j[:, k - 1], ceiling)
-        return jnp.sum(bound < threshold[:, None], axis=1) - taken       # (S,)
+    def threshold(best_j):
+        return jnp.minimum(best_j[:, k - 1], ceiling)
 
     def cond(carry):
-        return jnp.any(open_leaves(carry[0], carry[3]) > 0)
+        return jnp.any(jnp.min(carry[0], axis=1) < threshold(carry[1]))
 
     def body(carry):
-        best_j, best_x, best_leaf, taken = carry
-        open_count = open_leaves(best_j, taken)
-        # Round-robin: every state's next open leaf, then every state's second, ...
-        key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None],
-                        jnp.iinfo(jnp.int32).max)
+        remaining, best_j, best_x, best_leaf = carry
+        neg_bound, nearest = jax.lax.top_k(-remaining, depth)             # (S, depth), by bound
+        open_count = jnp.sum(-neg_bound < threshold(best_j)[:, None], axis=1)
+        # Round-robin: every state's first open leaf, then every state's second, ...
+        key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None], never)
         neg_key, flat = jax.lax.top_k(-key.reshape(-1), slots)
-        picked = neg_key > -jnp.iinfo(jnp.int32).max
+        picked = neg_key > -never
         owner, offset = flat // depth, flat % depth
-        position = jnp.minimum(taken[owner] + offset, K - 1)
+        position = nearest[owner, offset]
         leaves = cand[owner, position]
         sub = _tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])
         usable = _usable(sub, x_new, x[owner], wts, contrast, feasibility)
         x_new = jnp.where(usable[:, None], x_new, sub.x)
         j = objectives(sub, x_new, wts)
-        ok = picked & sub.feasible & jnp.isfinite(bound[owner, position]) & usable & (j < ceiling[owner])
+        ok = picked & sub.feasible & jnp.isfinite(remaining[owner, position]) & usable & (j < ceiling[owner])
         j = jnp.where(ok, j, jnp.inf)
         # Each state's new solutions, merged with its k best.
         new_j = jnp.full((S, depth), jnp.inf).at[owner, offset].min(j)
@@ -395,13 +394,13 @@ def _solve_chunk(tree, x, r, cand, j_self, *, cons, wts, curvature, num_explanat
         neg, top = jax.lax.top_k(-jnp.concatenate([best_j, new_j], axis=1), k)
         best_x = jnp.take_along_axis(jnp.concatenate([best_x, new_x], axis=1), top[..., None], axis=1)
         best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, new_leaf], axis=1), top, axis=1)
-        taken = taken + jnp.zeros(S, jnp.int32).at[owner].add(picked.astype(jnp.int32))
-        return -neg, best_x, best_leaf, taken
+        # (owner, position) pairs are distinct, picked or not: unpicked ones keep their bound.
+        remaining = remaining.at[owner, position].set(jnp.where(picked, jnp.inf, remaining[owner, position]))
+        return remaining, -neg, best_x, best_leaf
 
-    init = (jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype),
-            jnp.full((S, k), -1, jnp.int32), jnp.zeros(S, jnp.int32))
-    best_j, best_x, best_leaf, _ = jax.lax.while_loop(cond, body, init)
-    return best_x, best_leaf, best_j, jnp.isfinite(bound[:, 0])
+    init = (bound, jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype), jnp.full((S, k), -1, jnp.int32))
+    _, best_j, best_x, best_leaf = jax.lax.while_loop(cond, body, init)
+    return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
 
 
 def _tightened(sub: LeafProblem, feasibility) -> LeafProblem:
