@@ -144,7 +144,10 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
       solver: :class:`SolverOptions`.
       devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh);
         default all local devices, for batches of at least ``state_chunk`` states per
-        device. The result equals one device's.
+        device. The result equals one device's. Where ``jax.distributed`` is initialised
+        (several processes) and ``devices`` is left out, every process passes the same
+        whole batch, explains its contiguous share on its local devices, and returns the
+        whole Explanation gathered from all processes.
 
     Returns:
       An :class:`Explanation`. Works inside ``jax.jit`` with these options static and
@@ -215,15 +218,43 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     args = (tree, states, target, cons, f_scale, o_scale,
             jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity))
     devices = tuple(jax.local_devices() if devices is None else devices)
-    if len(devices) == 1 or (devices_default and B < len(devices) * state_chunk):
+    if devices_default and jax.process_count() > 1 and _is_concrete(states):
+        return _across_processes(args, static, devices)
+    return _on_devices(args, static, devices, devices_default)
+
+
+def _on_devices(args, static, devices, devices_default):
+    """_explain of the batch split across ``devices`` (one program per device)."""
+    states, target = args[1], args[2]
+    B = states.shape[0]
+    if len(devices) == 1 or (devices_default and B < len(devices) * static["state_chunk"]):
         return _explain(*args, **static)  # small batches: splitting costs more than it saves
     # Split the batch across the devices; rows are independent, so the result equals one
     # device's. The batch is padded to a multiple of the device count, then cut back.
     pad = -B % len(devices)
     run = _sharded_program(devices, target is not None, **static)
-    result = run(tree, _pad_rows(states, pad), None if target is None else _pad_rows(target, pad),
+    result = run(args[0], _pad_rows(states, pad), None if target is None else _pad_rows(target, pad),
                  *args[3:])
     return jax.tree_util.tree_map(lambda a: a[:B], result)
+
+
+def _across_processes(args, static, devices):
+    """With jax.distributed initialised: each process explains its contiguous share of the
+    batch (which every process passes whole) on its local devices, and the shares are
+    gathered, so every process returns the whole Explanation."""
+    from jax.experimental import multihost_utils
+
+    states, target = args[1], args[2]
+    B, count, index = states.shape[0], jax.process_count(), jax.process_index()
+    share = -(-B // count)
+    pad = share * count - B
+
+    def mine(a):
+        return None if a is None else _pad_rows(a, pad)[index * share:(index + 1) * share]
+
+    local = _on_devices((args[0], mine(states), mine(target)) + args[3:], static, devices, True)
+    gathered = multihost_utils.process_allgather(local, tiled=True)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a[:B]), gathered)
 
 
 @functools.lru_cache(maxsize=32)
