@@ -20,6 +20,7 @@ class FidelityReport:
       leaf_counts: (L,) training samples per leaf, in FlatTree leaf order.
       num_train, num_holdout: sample counts.
       output_names: optional (n,) names for printing.
+      states: optional description of the held-out states (e.g. "uniform in the data box").
     """
 
     r2: tuple[float, ...]
@@ -29,10 +30,11 @@ class FidelityReport:
     num_train: int
     num_holdout: int
     output_names: tuple[str, ...] | None = None
+    states: str | None = None
 
     @classmethod
     def compute(cls, tree: FlatTree, X_holdout, Y_holdout, leaf_counts, *, num_train=None,
-                output_names=None) -> "FidelityReport":
+                output_names=None, states=None) -> "FidelityReport":
         """X_holdout: (B, m), Y_holdout: (B, n) black-box outputs, leaf_counts: (L,)."""
         X = np.asarray(X_holdout, np.float32)
         Y = np.asarray(Y_holdout, np.float64).reshape(len(X), -1)
@@ -53,7 +55,8 @@ class FidelityReport:
                    leaf_counts=tuple(map(int, counts)),
                    num_train=int(counts.sum() if num_train is None else num_train),
                    num_holdout=len(X),
-                   output_names=None if output_names is None else tuple(map(str, output_names)))
+                   output_names=None if output_names is None else tuple(map(str, output_names)),
+                   states=states)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dict (for ``FlatTree.save(metadata={"fidelity": ...})``)."""
@@ -72,7 +75,8 @@ class FidelityReport:
         names = self.output_names or tuple(f"y{j}" for j in range(len(self.r2)))
         width = max(8, *map(len, names))
         counts = np.asarray(self.leaf_counts)
-        lines = [f"Fidelity on {self.num_holdout} held-out states ({len(counts)} leaves, "
+        held_out = f"held-out states, {self.states}" if self.states else "held-out states"
+        lines = [f"Fidelity on {self.num_holdout} {held_out} ({len(counts)} leaves, "
                  f"{self.num_train} training samples; per leaf min {counts.min()}, "
                  f"median {int(np.median(counts))}, max {counts.max()})",
                  f"{'output':<{width}}  {'R²':>9}  {'MAE':>10}  {'max error':>10}"]

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from lmtcfe_jax import apps, envs, policies
+from lmtcfe_jax.fidelity import FidelityReport
 from lmtcfe_jax.cli import main as cli_main
 from lmtcfe_jax.envs.docking import VesselState
 
@@ -37,6 +38,8 @@ def test_shipped_surrogate_loads_with_its_fidelity():
     assert min(fid["r2"]) > R2_MIN, fid["r2"]
     assert meta["output_names"] == ["F_bow", "F_port", "alpha_port", "F_stbd", "alpha_stbd"]
     assert meta["feature_names"][3] == "d_obs" and "fidelity_uniform" in meta
+    uniform = FidelityReport.from_dict(meta["fidelity_uniform"])
+    assert uniform.states == "uniform in the data box" and "uniform in the data box" in str(uniform)
 
 
 def test_pose_reconstruction_round_trips(env):
