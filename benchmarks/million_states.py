@@ -34,6 +34,7 @@ import time
 import jax
 import numpy as np
 
+from provenance import library_info, load_average
 from lmtcfe_jax import Status, apps, explain
 from lmtcfe_jax.report import summarise
 
@@ -42,28 +43,6 @@ RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "m
 
 def log(*parts):
     print(*parts, file=sys.stderr, flush=True)
-
-
-def library_info() -> dict:
-    """Which lmtcfe_jax ran: its path, the commit of the git tree it lives in and whether
-    lmtcfe_jax/ differs from that commit (others may be editing the working tree)."""
-    import subprocess
-    import lmtcfe_jax
-    pkg = os.path.dirname(os.path.abspath(lmtcfe_jax.__file__))
-    info = {"path": pkg, "commit": None, "modified": None}
-    try:
-        git = ["git", "-C", os.path.dirname(pkg)]
-        info["commit"] = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True,
-                                        check=True).stdout.strip()
-        info["modified"] = bool(subprocess.run(git + ["status", "--porcelain", "--", pkg],
-                                               capture_output=True, text=True, check=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return info
-
-
-def load():
-    return [round(v, 2) for v in os.getloadavg()]
 
 
 def rss_mb() -> float:
@@ -142,7 +121,7 @@ def main(argv=None):
     if args.states < 1 or args.chunk < 1:
         parser.error("--states and --chunk must be >= 1")
     command = " ".join(["python benchmarks/million_states.py"] + (sys.argv[1:] if argv is None else list(argv)))
-    load_start = load()
+    load_start = load_average()
     t_start = time.perf_counter()
 
     # The docking job's own settings; its one sampled state is not used.
@@ -182,7 +161,7 @@ def main(argv=None):
         summary_s += t_done - t_explained
         chunk_explain_s.append(round(t_explained - t_sampled, 3))
         rss_after.append(round(rss_mb(), 1))
-        loads.append(load())
+        loads.append(load_average())
         elapsed = t_done - t_loop
         rate = totals.states / elapsed
         eta = (num_chunks - i - 1) * (t_done - t) if i else float("nan")
@@ -213,7 +192,7 @@ def main(argv=None):
         "peak_rss_mb": round(peak_rss_mb(), 1), "rss_after_setup_mb": round(rss_setup, 1),
         "rss_after_first_chunk_mb": rss_after[0], "rss_after_last_chunk_mb": rss_after[-1],
         "rss_after_chunk_mb": rss_after,
-        "load_avg_start": load_start, "load_avg_end": load(),
+        "load_avg_start": load_start, "load_avg_end": load_average(),
         "load_avg_1min_max": max(l[0] for l in loads),
         "device": jax.devices()[0].device_kind, "devices": len(jax.local_devices()),
         "cpu_count": os.cpu_count(), "machine": platform.machine(), "jax": jax.__version__,

@@ -40,6 +40,7 @@ import time
 import jax
 import numpy as np
 
+from provenance import library_info, load_average
 from lmtcfe_jax import Status, explain
 from lmtcfe_jax.synthetic import fit_tree, make_function
 
@@ -81,28 +82,6 @@ class CompileEvents:
     def take(self) -> dict[str, float]:
         out, self.totals = self.totals, {}
         return out
-
-
-def library_info() -> dict:
-    """Which lmtcfe_jax ran: its path, the commit of the git tree it lives in and whether
-    lmtcfe_jax/ differs from that commit (others may be editing the working tree)."""
-    import subprocess
-    import lmtcfe_jax
-    pkg = os.path.dirname(os.path.abspath(lmtcfe_jax.__file__))
-    info = {"path": pkg, "commit": None, "modified": None}
-    try:
-        git = ["git", "-C", os.path.dirname(pkg)]
-        info["commit"] = subprocess.run(git + ["rev-parse", "HEAD"], capture_output=True, text=True,
-                                        check=True).stdout.strip()
-        info["modified"] = bool(subprocess.run(git + ["status", "--porcelain", "--", pkg],
-                                               capture_output=True, text=True, check=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return info
-
-
-def load() -> list[float]:
-    return [round(v, 2) for v in os.getloadavg()]
 
 
 def make_tree(leaves, features, outputs, seed=0):
@@ -211,7 +190,7 @@ def run_sweep(name, spec, modes, budget_s, events, args):
                           "a smaller point of this series was already skipped")
                 stopped.add(series)
                 row = {**base, "mode": mode, "states": num_states, "skipped": True,
-                       "reason": reason, "load_avg": load()}
+                       "reason": reason, "load_avg": load_average()}
                 log(f"[{name}] {label} {mode} x={x}: skipped ({reason})")
                 print(json.dumps(row), flush=True)
                 rows.append(row)
@@ -221,10 +200,10 @@ def run_sweep(name, spec, modes, budget_s, events, args):
                 trees[key] = make_tree(*key)
             f, tree, fit = trees[key]
             log(f"[{name}] {label} {mode} x={x} ({num_states} states, {tree.num_leaves} leaves) ...")
-            load_before = load()
+            load_before = load_average()
             r = measure(f, tree, num_states, mode, events, args)
             row = {**base, "leaves": tree.num_leaves, **fit, **r,
-                   "load_avg_before": load_before, "load_avg": load(),
+                   "load_avg_before": load_before, "load_avg": load_average(),
                    "device": jax.devices()[0].device_kind, "devices": len(jax.local_devices()),
                    "cpu_count": os.cpu_count(), "machine": platform.machine()}
             log(f"    {row['states_per_s']:,.0f} states/s (best of {row['repeats']}: "
@@ -361,7 +340,7 @@ def main(argv=None):
     meta = {"command": " ".join(["python benchmarks/scaling.py"] + (sys.argv[1:] if argv is None else list(argv))),
             "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
             "machine": platform.machine(), "jax": jax.__version__, "library": library_info(),
-            "load_avg_start": load()}
+            "load_avg_start": load_average()}
     t0 = time.perf_counter()
     rows = []
     for i, s in enumerate(sweeps):
@@ -369,7 +348,7 @@ def main(argv=None):
         left = args.budget - (time.perf_counter() - t0)
         share = BUDGET_SHARE[s] / sum(BUDGET_SHARE[t] for t in sweeps[i:])
         rows += run_sweep(s, config[s], modes, left * share, events, args)
-    meta.update(total_s=time.perf_counter() - t0, load_avg_end=load())
+    meta.update(total_s=time.perf_counter() - t0, load_avg_end=load_average())
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out, "w") as fh:
         json.dump({"meta": meta, "rows": rows}, fh, indent=1)
