@@ -84,6 +84,7 @@ explain:                     # `lmtcfe explain docking [--config configs/docking
   target_shift: 5.0          # ... by this much in its unit (minus it where plus leaves the thruster's range)
   target_tolerance: 0.1      # target met: within this many output scales in every output
   immutable_obstacle: false  # true: d_obs and psi_obs may not change
+  feasibility: none          # pose: d_obs, psi_obs kept equal to what the pose (x~, y~, psi~) gives, at every solver step (slower)
   output_bounds: null        # 'actuators': the surrogate's outputs at x_cf within the thrusters' limits (much slower)
   num_explanations: 1
   candidates: all            # 'all' or a number of leaves

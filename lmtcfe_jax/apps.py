@@ -389,11 +389,54 @@ def docking_pose(berth, x_rel, y_rel, psi_rel) -> np.ndarray:
     :meth:`DockingEnv.berth_error`)."""
     b = np.asarray(berth, np.float64)
     x_rel, y_rel, psi_rel = (np.asarray(a, np.float64) for a in (x_rel, y_rel, psi_rel))
-    psi = np.angle(np.exp(1j * (b[2] - psi_rel)))
-    c, s = np.cos(psi), np.sin(psi)
-    x = b[0] - (c * x_rel - s * y_rel)
-    y = b[1] - (s * x_rel + c * y_rel)
-    return np.stack([x, y, psi], -1)
+    return np.asarray(_pose(b, x_rel, y_rel, psi_rel, np))
+
+
+def _pose(b, x_rel, y_rel, psi_rel, xp):
+    """docking_pose with the array module ``xp`` (numpy, or jax.numpy inside the solver)."""
+    psi = xp.arctan2(xp.sin(b[2] - psi_rel), xp.cos(b[2] - psi_rel))
+    c, s = xp.cos(psi), xp.sin(psi)
+    return xp.stack([b[0] - (c * x_rel - s * y_rel), b[1] - (s * x_rel + c * y_rel), psi], -1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DockingPose:
+    """Feasibility projection of the docking observations: d_obs and ψ̃_obs (features 3, 4)
+    must be what the harbour gives at the pose that x̃, ỹ, ψ̃ (features 0–2) describe. The
+    projection keeps x̃, ỹ, ψ̃ (clipped into the box) and sets d_obs, ψ̃_obs from the pose:
+    a retraction onto the consistent states, not a nearest point; NaN where the pose's
+    obstacle observations fall outside the box or the pose leaves the basin. Hashed by
+    identity (it holds the env)."""
+
+    env: Any
+
+    def _obstacle(self, x):
+        b = jnp.asarray(self.env.berth, jnp.float32)
+        eta = _pose(b, x[..., 0], x[..., 1], x[..., 2], jnp)
+        flat = eta.reshape(-1, 3)
+        obs = _docking_observe(self.env)(flat)[:, 3:5].reshape(eta.shape[:-1] + (2,))
+        inside = jnp.all((eta[..., :2] >= jnp.asarray(self.env.basin_lower))
+                         & (eta[..., :2] <= jnp.asarray(self.env.basin_upper)), -1)
+        return obs, inside
+
+    def residual(self, states):
+        """max(|Δd_obs| m, |Δψ̃_obs| rad) to the pose's obstacle observations; inf outside
+        the basin: (..., 8) -> (...)."""
+        obs, inside = self._obstacle(states)
+        d_err = jnp.abs(obs[..., 0] - states[..., 3])
+        psi_err = jnp.abs(jnp.arctan2(jnp.sin(obs[..., 1] - states[..., 4]), jnp.cos(obs[..., 1] - states[..., 4])))
+        return jnp.where(inside, jnp.maximum(d_err, psi_err), jnp.inf)
+
+    def tighten(self, lower, upper):
+        """The box itself: a valid (loose) bounding box of the consistent states in it."""
+        return lower, upper
+
+    def project(self, point, lower, upper):
+        x = jnp.clip(point, lower, upper)
+        obs, inside = self._obstacle(x)
+        x = x.at[3:5].set(obs)
+        ok = inside & jnp.all((x >= lower) & (x <= upper))
+        return jnp.where(ok, x, jnp.nan)
 
 
 def docking_obstacle_observations(env, eta) -> np.ndarray:
@@ -401,23 +444,23 @@ def docking_obstacle_observations(env, eta) -> np.ndarray:
     eta = np.asarray(eta, np.float32)
     shape = eta.shape[:-1]
     flat = jnp.asarray(eta.reshape(-1, 3))
-    obs = _docking_observe(env)(flat)
+    obs = _docking_observe(env, jitted=True)(flat)
     return np.asarray(obs)[:, 3:5].reshape(shape + (2,))
 
 
 _OBSERVE_CACHE: dict = {}
 
 
-def _docking_observe(env):
+def _docking_observe(env, jitted: bool = False):
+    """Observations at poses (P, 3) -> (P, 8), at rest; jitted once per env for host calls."""
     key = id(env)
     if key not in _OBSERVE_CACHE:
         from lmtcfe_jax.envs.docking import VesselState
 
-        @jax.jit
         def f(eta):
             return jax.vmap(lambda e: env.observe(VesselState(eta=e, nu=jnp.zeros(3, jnp.float32))))(eta)
-        _OBSERVE_CACHE[key] = (env, f)
-    return _OBSERVE_CACHE[key][1]
+        _OBSERVE_CACHE[key] = (env, f, jax.jit(f))
+    return _OBSERVE_CACHE[key][2 if jitted else 1]
 
 
 def docking_pose_feasibility(env, x, tolerance=DOCKING_POSE_TOLERANCE):
@@ -454,7 +497,7 @@ def docking_targets(y, thruster: int, shift: float) -> np.ndarray:
 
 DOCKING_DEFAULTS = {
     "states": 10000, "mode": "contrast", "target": None, "target_action": 0,
-    "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False,
+    "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False, "feasibility": "none",
     "output_bounds": None,
     "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
     "correction_rounds": 0, "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
@@ -501,6 +544,9 @@ def prepare_docking(config: dict, progress=None) -> Job:
     states = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
     kwargs = _explain_kwargs(c, black_box)
     kwargs.update(input_bounds=view_input_bounds(view, tree), target_tolerance=tol)
+    projection = _choice("feasibility", c["feasibility"], ("none", "pose"))
+    if projection == "pose":
+        kwargs["feasibility"] = DockingPose(env)
     if c["immutable_obstacle"]:
         kwargs["immutable"] = [3, 4]
     if c["output_bounds"] is not None:
@@ -531,7 +577,8 @@ def prepare_docking(config: dict, progress=None) -> Job:
         feasible, _, err = _feas(result)
         valid = np.asarray(result.valid[:, 0])
         share = float(feasible[:, 0][valid].mean()) if valid.any() else None
-        return {"feasibility": "pose", "immutable_obstacle": c["immutable_obstacle"],
+        return {"feasibility": "pose", "pose_projection": projection == "pose",
+                "immutable_obstacle": c["immutable_obstacle"],
                 "feasible_share": None if share is None else round(share, 4),
                 "feasible_tolerance": list(DOCKING_POSE_TOLERANCE),
                 "feasible_label": (f"pose-consistent (|Δd_obs| <= {DOCKING_POSE_TOLERANCE[0]:g} m, "
@@ -611,7 +658,7 @@ def _say(progress, text):
 
 
 __all__ = ["APPLICATIONS", "Application", "ConfigError", "DEFAULT_APPLICATION", "DOCKING_DEFAULTS",
-           "Job", "docking_obstacle_observations", "docking_pose", "docking_pose_feasibility",
+           "DockingPose", "Job", "docking_obstacle_observations", "docking_pose", "docking_pose_feasibility",
            "docking_sampler", "docking_targets", "load_docking",
            "PENDULUM_DEFAULTS", "SYNTHETIC_DEFAULTS", "circle_residual", "feasible_share",
            "get", "load_pendulum", "on_policy_states", "view_input_bounds",

@@ -73,6 +73,31 @@ def test_feasibility_false_for_an_inconsistent_obstacle_observation(env, sampler
     assert not apps.docking_pose_feasibility(env, nan)[0][0]
 
 
+def test_pose_projection_makes_obstacle_observations_follow_the_pose(env, sampler):
+    pose = apps.DockingPose(env)
+    obs = jnp.asarray(sampler(jax.random.PRNGKey(3), 8))
+    assert float(jnp.max(pose.residual(obs))) < 1e-4        # real states are consistent
+    lower, upper = jnp.full(8, -jnp.inf).at[3].set(0.0), jnp.full(8, jnp.inf)
+    moved = obs.at[:, 0].add(0.7).at[:, 3].add(2.0)          # x̃ moved, d_obs made up
+    projected = jax.vmap(pose.project, (0, None, None))(moved, lower, upper)
+    np.testing.assert_array_equal(np.asarray(projected[:, [0, 1, 2, 5, 6, 7]]),
+                                  np.asarray(moved[:, [0, 1, 2, 5, 6, 7]]))
+    assert apps.docking_pose_feasibility(env, np.asarray(projected))[0].all()
+    # Where the pose's d_obs lies outside the box there is no consistent point: NaN.
+    tight = lower.at[3].set(100.0)
+    assert np.isnan(np.asarray(pose.project(moved[0], tight, upper))).all()
+
+
+def test_cli_docking_with_the_pose_projection_is_pose_consistent(tmp_path):
+    out = tmp_path / "dock_pose"
+    assert cli_main(["explain", "docking", "--states", "16", "--mode", "target", "--out", str(out),
+                     "--no-progress", "--set", "feasibility=pose", "--set", "figure_states=0",
+                     "--examples", "0"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pose_projection"] is True and summary["status"]["ok"] == 16
+    assert summary["feasible_share"] == 1.0
+
+
 def test_targets_shift_one_thruster():
     y = np.array([[0.0, 20.0, 0.1, 5.0, 0.0], [1.0, -3.0, 0.0, 0.0, 0.0]], np.float32)
     t = apps.docking_targets(y, 1, 10.0)
