@@ -8,7 +8,8 @@ mode: each state's own action with one output shifted, as ``lmtcfe explain`` doe
 
 * ``lmtcfe``: :func:`lmtcfe_jax.explain`, batched, candidates="all" (exact over the tree);
 * ``lmtcfe + correction``: the same with ``correction_rounds`` Gauss-Newton rounds on the
-  black box;
+  black box; ``+ projection``: also with the application's feasibility projection (the
+  pendulum's unit circle, the docking vessel's pose consistency) at every solver step;
 * ``paper``: :mod:`benchmarks.paper_baseline` (Algorithms 1 and 2 with SLSQP per leaf,
   one state at a time, the first ``--paper-leaves`` leaves of the ordering);
 * ``wachter``: gradient counterfactuals on the policy network (:mod:`benchmarks.peers`);
@@ -61,6 +62,7 @@ class App:
     feature_names: tuple
     feasibility: Callable              # x_cf (B, m) -> (residual (B,), feasible (B,) bool)
     feasibility_label: str
+    projection: object                 # the feasibility projection explain() can keep
 
 
 def application(name: str, num_states: int, seed: int = 0) -> App:
@@ -78,7 +80,8 @@ def application(name: str, num_states: int, seed: int = 0) -> App:
             residual = apps.circle_residual(view, x_cf)
             return residual, residual <= apps.FEASIBLE_TOLERANCE
         return App(name, tree, black_box, states, targets, apps.view_input_bounds(view, tree), 0.05,
-                   view.feature_names, feasibility, f"|x²+y²−1| <= {apps.FEASIBLE_TOLERANCE:g}")
+                   view.feature_names, feasibility, f"|x²+y²−1| <= {apps.FEASIBLE_TOLERANCE:g}",
+                   apps.circle_feasibility("xy"))
     if name == "docking":
         env, view, policy, tree, _ = apps.load_docking()
         black_box = jax.jit(view.black_box(policy))
@@ -91,18 +94,20 @@ def application(name: str, num_states: int, seed: int = 0) -> App:
         tol = apps.DOCKING_POSE_TOLERANCE
         return App(name, tree, black_box, states, targets, apps.view_input_bounds(view, tree), 0.1,
                    view.feature_names, feasibility,
-                   f"pose-consistent (|Δd_obs| <= {tol[0]:g} m, |Δψ_obs| <= {tol[1]:g} rad); residual in tolerances")
+                   f"pose-consistent (|Δd_obs| <= {tol[0]:g} m, |Δψ_obs| <= {tol[1]:g} rad); residual in tolerances",
+                   apps.DockingPose(env))
     raise ValueError(f"unknown application {name!r}: pendulum or docking")
 
 
 # ----------------------------------------------------------------------------- methods
-def run_library(app: App, beta: float, correction_rounds: int = 0, repeats: int = 2):
+def run_library(app: App, beta: float, correction_rounds: int = 0, projection=None, repeats: int = 2):
     from lmtcfe_jax import explain
 
     def call():
         return explain(app.tree, app.states, mode="target", target=app.targets, black_box=app.black_box,
                        candidates="all", input_bounds=app.input_bounds, beta=beta,
-                       target_tolerance=app.tolerance, correction_rounds=correction_rounds)
+                       target_tolerance=app.tolerance, correction_rounds=correction_rounds,
+                       feasibility=projection)
 
     start = time.perf_counter()
     jax.block_until_ready(call().objective)
@@ -285,7 +290,7 @@ def main(argv=None):
     parser.add_argument("--paper-states", type=int, default=None,
                         help="states the paper baseline explains (default all); the J comparison uses these")
     parser.add_argument("--dice-states", type=int, default=None, help="states DiCE explains (default all)")
-    parser.add_argument("--methods", default="lmtcfe,lmtcfe+correction,paper,wachter,dice")
+    parser.add_argument("--methods", default="lmtcfe,lmtcfe+correction,lmtcfe+correction+projection,paper,wachter,dice")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=RESULTS)
     args = parser.parse_args(argv)
@@ -296,6 +301,8 @@ def main(argv=None):
         runs = {
             "lmtcfe": lambda: run_library(app, args.beta),
             "lmtcfe+correction": lambda: run_library(app, args.beta, args.correction_rounds),
+            "lmtcfe+correction+projection": lambda: run_library(app, args.beta, args.correction_rounds,
+                                                                app.projection, repeats=1),
             "paper": lambda: run_paper(_first(app, args.paper_states), args.beta, args.paper_leaves),
             "wachter": lambda: run_wachter(app, args.beta),
             "dice": lambda: run_dice(app, args.dice_states or args.states),
