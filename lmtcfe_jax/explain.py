@@ -93,8 +93,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
             feasibility=None, target_tolerance: float = 0.05, correction_rounds: int = 0,
-            state_chunk: int = 32,
-            leaf_chunk: int = 2, solver: SolverOptions = SolverOptions(),
+            state_chunk: int = 32, leaf_chunk: int = 2, solver: SolverOptions = SolverOptions(),
             devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
@@ -140,7 +139,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         longer the tree's optimum; the k explanations are ordered by
         ``objective_black_box``.
       state_chunk: states solved together (memory and straggler control).
-      leaf_chunk: leaves solved per branch-and-bound step.
+      leaf_chunk: leaf slots per state in a branch-and-bound step (a step solves
+        ``state_chunk * leaf_chunk`` leaves, dealt to the states with open leaves).
       solver: :class:`SolverOptions`.
       devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh);
         default all local devices, for batches of at least ``state_chunk`` states per
