@@ -94,6 +94,9 @@ def _docking_outputs(text: str, nb) -> None:
     assert "contrast mode, state" in text and "target mode, state" in text
     assert sum(line.startswith("state ") for line in text.splitlines()) >= 16
     assert sum(line.startswith("action  F_bow") for line in text.splitlines()) == 2
+    # the pose projection: every counterfactual pose-consistent
+    pose_line = next(line for line in text.splitlines() if "corrected, pose-consistent" in line)
+    assert pose_line.rstrip().endswith("pose-consistent 100.0%"), pose_line
     assert len(_images(nb)) >= 3          # the harbour and two explanation figures
 
 
@@ -108,6 +111,8 @@ def _docking_namespace(printed: str, namespace: dict) -> None:
         r = namespace["results"][mode, True]
         valid = np.asarray(r.valid[:, 0])
         np.testing.assert_array_equal(np.asarray(r.x_cf[:, 0, 3:5])[valid], states[valid, 3:5])
+    corrections = {label: (met, pose) for label, _, met, pose in namespace["correction_table"]}
+    assert corrections["corrected, pose-consistent"][1] == 1.0
     assert len(namespace["fig"].axes) >= 1 and len(namespace["fig2"].axes) >= 1
 
 
@@ -135,6 +140,7 @@ NOTEBOOKS = [
               "docking_sampler", "FidelityReport", 'mode in ("contrast", "target")',
               "docking_targets", "immutable in (None, [3, 4])", "docking_pose_feasibility",
               "change_rows", "format_change_table", "plot_explanations", "LMTCFE_NB_STATES",
+              "correction_rounds=4", "DockingPose",
               "LMTCFE_NB_EPISODES"),
              _docking_outputs, _docking_namespace),
 ]
