@@ -349,21 +349,7 @@ def docking_sampler(policy, env=None, steps: int = DOCKING_ROLLOUT_STEPS):
     steps each. Runs batches of episodes until ``num`` states are collected and returns a
     random subset of them (deterministic in ``key``)."""
     from lmtcfe_jax import envs
-    env = env or envs.make("docking")
-
-    @functools.partial(jax.jit, static_argnums=1)
-    def visited(key, episodes):
-        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
-
-        def body(carry, _):
-            state, done = carry
-            obs = state.obs
-            new = jax.vmap(env.step_command)(state, policy(obs))
-            return (new, jnp.maximum(done, new.done)), (obs, done)
-
-        _, (obs, done) = jax.lax.scan(body, (state, jnp.zeros(episodes, jnp.float32)), None,
-                                      length=steps)
-        return obs.reshape(-1, obs.shape[-1]), done.reshape(-1) == 0
+    visited = _docking_rollout(policy, env or envs.make("docking"), steps)
 
     def sampler(key, num):
         num = int(num)
@@ -381,6 +367,28 @@ def docking_sampler(policy, env=None, steps: int = DOCKING_ROLLOUT_STEPS):
         return obs[pick].astype(np.float32)
 
     return sampler
+
+
+@functools.lru_cache(maxsize=8)
+def _docking_rollout(policy, env, steps: int):
+    """The jitted rollout behind docking_sampler, one per (policy, env, steps), so samplers
+    made again for the same policy and env reuse its compiled program."""
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def visited(key, episodes):
+        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+
+        def body(carry, _):
+            state, done = carry
+            obs = state.obs
+            new = jax.vmap(env.step_command)(state, policy(obs))
+            return (new, jnp.maximum(done, new.done)), (obs, done)
+
+        _, (obs, done) = jax.lax.scan(body, (state, jnp.zeros(episodes, jnp.float32)), None,
+                                      length=steps)
+        return obs.reshape(-1, obs.shape[-1]), done.reshape(-1) == 0
+
+    return visited
 
 
 def docking_pose(berth, x_rel, y_rel, psi_rel) -> np.ndarray:

@@ -98,6 +98,15 @@ def test_cli_docking_with_the_pose_projection_is_pose_consistent(tmp_path):
     assert summary["feasible_share"] == 1.0
 
 
+def test_samplers_for_the_same_policy_share_one_rollout_program(env, sampler):
+    policy = policies.load("docking")
+    again = apps.docking_sampler(policy, env)
+    hits = apps._docking_rollout.cache_info().hits
+    apps.docking_sampler(policy, env)
+    assert apps._docking_rollout.cache_info().hits == hits + 1
+    np.testing.assert_array_equal(again(jax.random.PRNGKey(4), 64), again(jax.random.PRNGKey(4), 64))
+
+
 def test_targets_shift_one_thruster():
     y = np.array([[0.0, 20.0, 0.1, 5.0, 0.0], [1.0, -3.0, 0.0, 0.0, 0.0]], np.float32)
     t = apps.docking_targets(y, 1, 10.0)
