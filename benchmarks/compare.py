@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -63,6 +64,15 @@ class App:
     feasibility: Callable              # x_cf (B, m) -> (residual (B,), feasible (B,) bool)
     feasibility_label: str
     projection: object                 # the feasibility projection explain() can keep
+
+    @functools.cached_property
+    def paper_tree(self) -> paper_baseline.PaperTree:
+        """The tree as the paper baseline reads it, built once."""
+        return paper_baseline.PaperTree.from_flat(self.tree)
+
+    def paper_problem(self, beta: float) -> paper_baseline.Problem:
+        """Target mode with weight beta and this application's input bounds."""
+        return paper_baseline.Problem.of("target", self.input_bounds, beta=beta)
 
 
 def application(name: str, num_states: int, seed: int = 0) -> App:
@@ -122,8 +132,7 @@ def run_library(app: App, beta: float, correction_rounds: int = 0, projection=No
 
 
 def run_paper(app: App, beta: float, leaves: int):
-    tree = paper_baseline.PaperTree.from_flat(app.tree)
-    problem = paper_baseline.Problem.of("target", app.input_bounds, beta=beta)
+    tree, problem = app.paper_tree, app.paper_problem(beta)
     black_box = paper_baseline.numpy_black_box(app.black_box)
     black_box(app.states[0])  # compile the one-state black box before timing
     start = time.perf_counter()
@@ -166,8 +175,7 @@ def tree_objective(app: App, x_cf, beta, states=None, targets=None):
     x_cf is NaN."""
     states = app.states if states is None else states
     targets = app.targets if targets is None else targets
-    tree = paper_baseline.PaperTree.from_flat(app.tree)
-    problem = paper_baseline.Problem.of("target", app.input_bounds, beta=beta)
+    tree, problem = app.paper_tree, app.paper_problem(beta)
     finite = np.all(np.isfinite(x_cf), axis=1)
     leaves = np.asarray(app.tree.apply(np.where(finite[:, None], x_cf, 0.0).astype(np.float32)))
     return np.array([paper_baseline.objective(tree, problem, int(l), x, r, z) if ok else np.inf
@@ -184,8 +192,7 @@ def metrics(app: App, x_cf, seconds, beta, *, lmt: bool, states_used: int) -> di
     met = finite & np.all(np.abs(y_bb - targets) <= app.tolerance * output_scale, axis=1)
     dx = (x_cf - states) / feature_scale
     residual, feasible = app.feasibility(np.where(finite[:, None], x_cf, np.nan))
-    problem = paper_baseline.Problem.of("target", app.input_bounds, beta=beta)
-    tree = paper_baseline.PaperTree.from_flat(app.tree)
+    tree, problem = app.paper_tree, app.paper_problem(beta)
     j_bb = np.array([paper_baseline.objective_of_output(tree, problem, x, r, z, y) if ok else np.inf
                      for x, r, z, y, ok in zip(states, targets, x_cf, y_bb, finite)])
     row = {
