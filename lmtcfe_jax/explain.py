@@ -84,6 +84,7 @@ class Explanation:
 
 _MODES = ("contrast", "target")
 FEASIBILITY_TOLERANCE = 1e-4
+TRUST_RADIUS = 0.1  # target_rounds: the first trust region, feature scales each way
 _ORDERINGS = ("tree", "box")
 
 
@@ -93,7 +94,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
             feasibility=None, target_tolerance: float = 0.05, correction_rounds: int = 0,
-            state_chunk: int = 32, leaf_chunk: int = 2, solver: SolverOptions = SolverOptions(),
+            target_rounds: int = 0, state_chunk: int = 32, leaf_chunk: int = 2, solver: SolverOptions = SolverOptions(),
             devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
@@ -138,6 +139,17 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         correction of the surrogate's error where it matters. ``objective`` is then no
         longer the tree's optimum; the k explanations are ordered by
         ``objective_black_box``.
+      target_rounds: target mode with a black box: rounds, after the correction rounds,
+        for the counterfactuals whose black box still misses the target (``target_met``
+        False). Each solves the black box's linearisation at x_cf with the target band
+        (target +- 0.9 ``target_tolerance`` output scales, or the output bounds) as hard
+        bounds, in a trust region around x_cf over the input box (0.1 feature scales each
+        way at first, doubled after a round that helps, halved after one that does not),
+        so a counterfactual may leave its leaf (``leaf`` is then where it lies, and k
+        explanations may share one). Throughout the correction, a point meeting the
+        target is kept over one with a lower J; between two that miss, the nearer. Like
+        Wachter et al.'s raising of the output weight, this trades J for validity.
+        Chunks whose targets are all met skip the round.
       state_chunk: states solved together (memory and straggler control).
       leaf_chunk: leaf slots per state in a branch-and-bound step (a step solves
         ``state_chunk * leaf_chunk`` leaves, dealt to the states with open leaves).
@@ -197,6 +209,12 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         raise ValueError(f"expected correction_rounds to be an int >= 0, got {correction_rounds!r}")
     if correction_rounds and black_box is None:
         raise ValueError("correction_rounds corrects the surrogate with the black box: pass black_box")
+    if not (isinstance(target_rounds, (int, np.integer)) and not isinstance(target_rounds, bool)
+            and target_rounds >= 0):
+        raise ValueError(f"expected target_rounds to be an int >= 0, got {target_rounds!r}")
+    if target_rounds and (mode != "target" or black_box is None):
+        raise ValueError("target_rounds moves counterfactuals to the black box's target: "
+                         "pass mode='target' and black_box")
 
     in_lower, in_upper = _bounds("input_bounds", input_bounds, m, tree.data_lower, tree.data_upper)
     if mode == "contrast" and _is_concrete(in_lower) and not (
@@ -214,7 +232,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         black_box=black_box, contrast=mode == "contrast", output_bounded=output_bounded,
         sparse=sparsity > 0, feasibility=feasibility, num_explanations=int(num_explanations),
         num_candidates=num_candidates, ordering=ordering, target_tolerance=float(target_tolerance),
-        correction_rounds=int(correction_rounds), state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
+        correction_rounds=int(correction_rounds), target_rounds=int(target_rounds), state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
     args = (tree, states, target, cons, f_scale, o_scale,
             jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity))
     devices = tuple(jax.local_devices() if devices is None else devices)
@@ -270,11 +288,11 @@ def _sharded_program(devices: tuple, has_target: bool, **static):
 
 @functools.partial(jax.jit, static_argnames=(
     "black_box", "contrast", "output_bounded", "sparse", "feasibility", "num_explanations", "num_candidates",
-    "ordering", "target_tolerance", "correction_rounds", "state_chunk", "leaf_chunk", "solver"))
+    "ordering", "target_tolerance", "correction_rounds", "target_rounds", "state_chunk", "leaf_chunk", "solver"))
 def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
              black_box, contrast, output_bounded, sparse, feasibility, num_explanations,
-             num_candidates, ordering, target_tolerance, correction_rounds, state_chunk, leaf_chunk,
-             solver) -> Explanation:
+             num_candidates, ordering, target_tolerance, correction_rounds, target_rounds, state_chunk,
+             leaf_chunk, solver) -> Explanation:
     B, m = states.shape
     wts = Weights(feature=1.0 / feature_scale, output=1.0 / output_scale ** 2,
                   change_tol=CHANGE_TOLERANCE * feature_scale, quadratic=quadratic,
@@ -308,17 +326,17 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     y_cf_bb = gap = met = j_bb = None
     if black_box is not None:
         y_cf_bb = _black_box_at(black_box, x_cf, valid, x, tree.num_outputs)
-    if correction_rounds:
+    if correction_rounds or target_rounds:
         correct = functools.partial(
-            _correct_chunk, tree, black_box=black_box, rounds=correction_rounds, cons=cons, wts=wts,
-            solver=solver, contrast=contrast, output_bounded=output_bounded,
-            sparse=sparse, feasibility=feasibility)
+            _correct_chunk, tree, black_box=black_box, rounds=correction_rounds, target_rounds=target_rounds,
+            cons=cons, wts=wts, solver=solver, contrast=contrast, output_bounded=output_bounded, sparse=sparse,
+            feasibility=feasibility, output_scale=output_scale, target_tolerance=target_tolerance)
         x_cf, leaf, valid, y_cf_bb = _map_chunks(correct, (x, r, x_cf, leaf, valid, y_cf_bb), state_chunk)
     nan = jnp.float32(jnp.nan)
     x_cf = jnp.where(valid[..., None], x_cf, nan)
     leaf = jnp.where(valid, leaf, -1)
     y_cf_tree = jnp.where(valid[..., None], tree.predict_leaf(x_cf, jnp.maximum(leaf, 0)), nan)
-    if correction_rounds:  # the points moved: J under the tree where they are now
+    if correction_rounds or target_rounds:  # the points moved: J under the tree where they are now
         obj = objective_of_error(x_cf - x[:, None, :], y_cf_tree - r[:, None, :], wts)
     obj = jnp.where(valid, obj, jnp.inf)
     changed = valid[..., None] & (jnp.abs(x_cf - states[:, None, :]) > wts.change_tol)
@@ -327,12 +345,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
         j_bb = jnp.where(valid, objective_of_error(x_cf - x[:, None, :], y_cf_bb - r[:, None, :], wts), jnp.inf)
         gap = jnp.abs(y_cf_tree - y_cf_bb)
         if not contrast:
-            if output_bounded:
-                tol = 1e-5 * output_scale
-                inside = (y_cf_bb >= cons.output_lower - tol) & (y_cf_bb <= cons.output_upper + tol)
-            else:
-                inside = jnp.abs(y_cf_bb - target[:, None, :]) <= target_tolerance * output_scale
-            met = valid & jnp.all(inside, axis=-1)
+            met = valid & _meets_target(y_cf_bb, target, cons, output_bounded, output_scale, target_tolerance)
     return Explanation(
         x_cf=x_cf, y_cf_tree=y_cf_tree, y_cf_black_box=y_cf_bb, fidelity_gap=gap,
         target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, objective_black_box=j_bb, valid=valid,
@@ -458,41 +471,119 @@ def _usable(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
     return ok
 
 
-def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, cons, wts, solver, contrast, output_bounded, sparse, feasibility):
-    """Gauss-Newton correction of S states' k counterfactuals (see ``correction_rounds``).
-    x: (S, m), r: (S, n), x_cf: (S, k, m), leaf, valid: (S, k), y_bb: (S, k, n) the black
-    box at x_cf. Returns x_cf, leaf, valid, y_bb, best first by the black-box objective."""
-    leaf_safe = jnp.maximum(leaf, 0)
-    per_slot = jax.vmap(leaf_problem, (None, 0, None, None, None))
-    sub = _tightened(jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, leaf_safe, x, r, cons), feasibility)
-    solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
-                                  output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
-    solve = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))
+def _meets_target(y, target, cons, output_bounded, output_scale, target_tolerance):
+    """Target mode: outputs y (B, k, n) inside the output bounds (to 1e-5 output scales)
+    when those are given, else within ``target_tolerance`` output scales of the target
+    (B, n): (B, k)."""
+    if output_bounded:
+        slack = 1e-5 * output_scale
+        inside = (y >= cons.output_lower - slack) & (y <= cons.output_upper + slack)
+    else:
+        inside = jnp.abs(y - target[:, None, :]) <= target_tolerance * output_scale
+    return jnp.all(inside, axis=-1)
+
+
+def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, target_rounds, cons, wts,
+                   solver, contrast, output_bounded, sparse, feasibility, output_scale, target_tolerance):
+    """Black-box correction of S states' k counterfactuals: ``rounds`` Gauss-Newton rounds
+    in the leaf box (``correction_rounds``), then ``target_rounds`` trust-region rounds on
+    those that miss the target, from the counterfactuals and from the state (see
+    ``target_rounds``). x: (S, m), r: (S, n), x_cf: (S, k, m), leaf, valid: (S, k), y_bb:
+    (S, k, n) the black box at x_cf. Returns x_cf, leaf, valid, y_bb, best first by the
+    black-box objective (those meeting the target first with ``target_rounds``)."""
     S, k, m = x_cf.shape
     n = r.shape[1]
+    per_slot = jax.vmap(leaf_problem, (None, 0, None, None, None))
+    sub = _tightened(jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, jnp.maximum(leaf, 0), x, r, cons),
+                     feasibility)
     jacobian = jax.vmap(jax.jacfwd(lambda z: _call_black_box(black_box, z[None], n)[0]))
+    band = 0.9 * target_tolerance * output_scale   # a margin for the linearisation's error
+    lo_in = jnp.where(cons.immutable, x, cons.input_lower)[:, None, :]
+    hi_in = jnp.where(cons.immutable, x, cons.input_upper)[:, None, :]
 
-    def black_box_objective(z, y):
+    def black_box_objective(z, y, valid):
         return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
 
-    def one_round(carry, _):
+    def miss(y):  # how far the target is missed, in output scales (0 where met)
+        if not target_rounds:
+            return jnp.zeros(y.shape[:2])
+        if output_bounded:
+            outside = jnp.maximum(cons.output_lower - y, y - cons.output_upper)
+        else:
+            outside = jnp.abs(y - r[:, None, :]) - target_tolerance * output_scale
+        return jnp.max(jnp.maximum(outside, 0.0) / output_scale, axis=-1)
+
+    def linearised(sub, x_cf, y_bb, valid):  # the slots' problems with the black box's linearisation
+        slots = x_cf.shape[1]
+        slope = jacobian(jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(S * slots, m))
+        slope = slope.reshape(S, slots, n, m)
+        e0 = y_bb - r[:, None, :] - jnp.einsum("sknm,skm->skn", slope, x_cf - x[:, None, :])
+        curvature = leaf_curvature(slope.reshape(S * slots, n, m), wts.output).reshape(S, slots)
+        return sub._replace(coef=slope, e0=e0), curvature
+
+    def step(carry, sub, valid, problem, curvature, bounded, move):
+        """Solve, then keep the new point where it misses the target by less or, missing it
+        by as much, has a lower black-box J (and where ``move``)."""
         x_cf, y_bb, j_bb = carry
-        slope = jacobian(jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(S * k, m))
-        linear = sub._replace(coef=slope.reshape(S, k, n, m),
-                              e0=y_bb - r[:, None, :] - jnp.einsum("sknm,skm->skn", slope.reshape(S, k, n, m),
-                                                                   x_cf - x[:, None, :]))
-        x_new = solve(linear, wts, leaf_curvature(slope, wts.output).reshape(S, k))
-        usable = valid & _usable(linear, x_new, x[:, None, :], wts, contrast, feasibility)
+        solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
+                                      output_bounded=bounded, sparse=sparse, feasibility=feasibility)
+        x_new = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))(problem, wts, curvature)
+        # A point short of an unreachable band still counts where it misses by less.
+        usable = move & valid & _usable(problem._replace(e_lower=sub.e_lower, e_upper=sub.e_upper), x_new,
+                                        x[:, None, :], wts, contrast, feasibility)
         x_new = jnp.where(usable[..., None], x_new, x_cf)
         y_new = _black_box_at(black_box, x_new, valid, x, n)
-        j_new = jnp.where(usable, black_box_objective(x_new, y_new), jnp.inf)
-        better = j_new < j_bb
+        j_new = jnp.where(usable, black_box_objective(x_new, y_new, valid), jnp.inf)
+        miss_new, miss_old = miss(y_new), miss(y_bb)
+        better = usable & ((miss_new < miss_old) | ((miss_new == miss_old) & (j_new < j_bb)))
         return (jnp.where(better[..., None], x_new, x_cf), jnp.where(better[..., None], y_new, y_bb),
-                jnp.minimum(j_new, j_bb)), None
+                jnp.where(better, j_new, j_bb)), better
 
-    init = (x_cf, y_bb, black_box_objective(x_cf, y_bb))
-    (x_cf, y_bb, j_bb), _ = jax.lax.scan(one_round, init, None, length=rounds)
-    order = jnp.argsort(j_bb, axis=1)
+    def correction_round(carry, _):
+        problem, curvature = linearised(sub, *carry[:2], valid)
+        return step(carry, sub, valid, problem, curvature, output_bounded, True)[0], None
+
+    carry = (x_cf, y_bb, black_box_objective(x_cf, y_bb, valid))
+    carry, _ = jax.lax.scan(correction_round, carry, None, length=rounds)
+    if target_rounds:
+        # One more track per state, from the state itself: a counterfactual may sit where
+        # the black box cannot reach the target nearby, and the state is the other start.
+        first = valid[:, :1]
+        y_x = _black_box_at(black_box, x[:, None, :], first, x, n)
+        carry = (jnp.concatenate([carry[0], x[:, None, :]], axis=1), jnp.concatenate([carry[1], y_x], axis=1),
+                 jnp.concatenate([carry[2], black_box_objective(x[:, None, :], y_x, first)], axis=1))
+        sub_all = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, a[:, :1]], axis=1), sub)
+        valid_all = jnp.concatenate([valid, first], axis=1)
+        leaf = jnp.concatenate([leaf, leaf[:, :1]], axis=1)
+
+        def target_round(state, _):
+            # The band as output bounds (unless output bounds are given), and a trust
+            # region around each point over the whole input box in place of the leaf box.
+            # Skipped where every state has a point that meets its target.
+            carry, radius = state
+            missed = miss(carry[1]) > 0
+            missed = missed & jnp.all(missed[:, :k], axis=1, keepdims=True)  # nothing met yet
+
+            def run(_):
+                problem, curvature = linearised(sub_all, *carry[:2], valid_all)
+                reach = radius[..., None] / wts.feature
+                e_lower, e_upper = (problem.e_lower, problem.e_upper) if output_bounded else (
+                    jnp.maximum(problem.e_lower, -band), jnp.minimum(problem.e_upper, band))
+                problem = _tightened(problem._replace(lower=jnp.clip(carry[0] - reach, lo_in, hi_in),
+                                                      upper=jnp.clip(carry[0] + reach, lo_in, hi_in),
+                                                      e_lower=e_lower, e_upper=e_upper), feasibility)
+                new, better = step(carry, sub_all, valid_all, problem, curvature, True, missed)
+                return new, jnp.where(missed, jnp.where(better, 2.0 * radius, 0.5 * radius), radius)
+
+            return jax.lax.cond(jnp.any(missed & valid_all), run, lambda _: state, None), None
+
+        (carry, _), _ = jax.lax.scan(target_round, (carry, jnp.full((S, k + 1), TRUST_RADIUS)), None,
+                                     length=target_rounds)
+        valid = valid_all
+        # Points may have left their leaf.
+        leaf = jnp.where(valid, tree.apply(carry[0].reshape(-1, m)).reshape(S, k + 1), leaf)
+    x_cf, y_bb, j_bb = carry
+    order = jnp.lexsort((j_bb, jnp.where(valid, miss(y_bb), jnp.inf)), axis=1)[:, :k]
     pick = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
     return pick(x_cf), pick(leaf), pick(valid), pick(y_bb)
 

@@ -41,6 +41,9 @@ def setup():
     (dict(black_box=lambda x: x[:, :1] * jnp.ones((1, 3))), ValueError, r"black_box to map"),
     (dict(correction_rounds=2), ValueError, "correction_rounds corrects the surrogate with the black box"),
     (dict(correction_rounds=-1, black_box=lambda x: x[:, :2]), ValueError, "correction_rounds to be an int"),
+    (dict(target_rounds=2.5), ValueError, "target_rounds to be an int"),
+    (dict(target_rounds=2, black_box=lambda x: x[:, :2]), ValueError, "target_rounds moves counterfactuals"),
+    (dict(target_rounds=2, mode="target", target=[0.0, 0.0]), ValueError, "target_rounds moves counterfactuals"),
 ])
 def test_malformed_calls_name_the_problem(setup, kwargs, error, match):
     _, tree, states = setup
@@ -153,3 +156,46 @@ def test_one_correction_round_removes_a_constant_surrogate_error(setup):
                                np.asarray(moved.objective[same_leaf, 0]), rtol=1e-4, atol=1e-5)
     # The moved problem is the black box's problem over all leaves: nothing beats it.
     assert np.all(np.asarray(moved.objective[:, 0]) <= np.asarray(corrected.objective_black_box[:, 0]) + 1e-4)
+
+
+def test_target_rounds_reach_targets_the_surrogate_misreads(setup):
+    """A black box that disagrees with the tree by a smooth, state-dependent amount: the
+    tree's optimum and the leaf-box correction miss many targets; the target rounds meet
+    nearly all (every target is reachable, but the search is local), keep met targets met,
+    and report the leaf each point lies in."""
+    _, tree, states = setup
+    black_box = lambda x: tree.predict(x) + 0.4 * jnp.sin(3.0 * x[:, :N])
+    reachable = np.random.default_rng(1).uniform(-0.8, 0.8, states.shape).astype(np.float32)
+    target = np.asarray(black_box(reachable))   # the black box meets it at some input
+    kw = dict(mode="target", target=target, black_box=black_box, target_tolerance=0.02, beta=10.0,
+              num_explanations=2, correction_rounds=2)
+    corrected = explain(tree, states, **kw)
+    enforced = explain(tree, states, target_rounds=16, **kw)
+    before, after = np.asarray(corrected.target_met), np.asarray(enforced.target_met)
+    assert before[:, 0].mean() < 0.8
+    assert after[:, 0].mean() >= 0.9
+    assert np.all(after[:, 0] >= before[:, 0])
+    y = np.asarray(enforced.y_cf_black_box[:, 0])
+    np.testing.assert_array_equal(after[:, 0], np.all(np.abs(y - target) <= 0.02 * np.asarray(tree.output_scale), -1))
+    x_cf = np.asarray(enforced.x_cf)
+    np.testing.assert_array_equal(np.asarray(tree.apply(x_cf.reshape(-1, M))).reshape(x_cf.shape[:2]),
+                                  np.asarray(enforced.leaf))
+    lower, upper = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+    assert np.all((x_cf >= lower - 1e-6) & (x_cf <= upper + 1e-6))
+    # Met targets come first; among met ones, the lower black-box J.
+    met, j = after, np.asarray(enforced.objective_black_box)
+    assert np.all(met[:, 0] >= met[:, 1])
+    both = met[:, 0] & met[:, 1]
+    assert np.all(j[both, 0] <= j[both, 1] + 1e-6)
+    again = explain(tree, states, target_rounds=16, **kw)
+    np.testing.assert_array_equal(np.asarray(again.x_cf), x_cf)
+
+
+def test_target_rounds_hold_immutable_features(setup):
+    _, tree, states = setup
+    black_box = lambda x: tree.predict(x) + 0.4 * jnp.sin(3.0 * x[:, :N])
+    target = np.asarray(black_box(states)) + 0.3
+    result = explain(tree, states, mode="target", target=target, black_box=black_box, immutable=[2],
+                     target_rounds=8, correction_rounds=1)
+    ok = np.asarray(result.valid[:, 0])
+    np.testing.assert_array_equal(np.asarray(result.x_cf[ok, 0, 2]), states[ok, 2])
