@@ -8,7 +8,8 @@ mode: each state's own action with one output shifted, as ``lmtcfe explain`` doe
 
 * ``lmtcfe``: :func:`lmtcfe_jax.explain`, batched, candidates="all" (exact over the tree);
 * ``lmtcfe + correction``: the same with ``correction_rounds`` Gauss-Newton rounds on the
-  black box; ``+ projection``: also with the application's feasibility projection (the
+  black box; ``+ target``: then also ``target_rounds`` trust-region rounds for those that
+  still miss the target; ``+ projection``: also with the application's feasibility projection (the
   pendulum's unit circle, the docking vessel's pose consistency) at every solver step;
 * ``paper``: :mod:`benchmarks.paper_baseline` (Algorithms 1 and 2 with SLSQP per leaf,
   one state at a time, the first ``--paper-leaves`` leaves of the ordering);
@@ -110,14 +111,15 @@ def application(name: str, num_states: int, seed: int = 0) -> App:
 
 
 # ----------------------------------------------------------------------------- methods
-def run_library(app: App, beta: float, correction_rounds: int = 0, projection=None, repeats: int = 2):
+def run_library(app: App, beta: float, correction_rounds: int = 0, projection=None, repeats: int = 2,
+                target_rounds: int = 0):
     from lmtcfe_jax import explain
 
     def call():
         return explain(app.tree, app.states, mode="target", target=app.targets, black_box=app.black_box,
                        candidates="all", input_bounds=app.input_bounds, beta=beta,
                        target_tolerance=app.tolerance, correction_rounds=correction_rounds,
-                       feasibility=projection)
+                       target_rounds=target_rounds, feasibility=projection)
 
     start = time.perf_counter()
     jax.block_until_ready(call().objective)
@@ -293,11 +295,13 @@ def main(argv=None):
     parser.add_argument("--beta", type=float, default=10.0,
                         help="output weight of J for every method (Wachter's starting λ)")
     parser.add_argument("--correction-rounds", type=int, default=4)
+    parser.add_argument("--target-rounds", type=int, default=16, help="target_rounds of lmtcfe+target")
     parser.add_argument("--paper-leaves", type=int, default=3, help="leaves the paper's method solves per state")
     parser.add_argument("--paper-states", type=int, default=None,
                         help="states the paper baseline explains (default all); the J comparison uses these")
     parser.add_argument("--dice-states", type=int, default=None, help="states DiCE explains (default all)")
-    parser.add_argument("--methods", default="lmtcfe,lmtcfe+correction,lmtcfe+correction+projection,paper,wachter,dice")
+    parser.add_argument("--methods", default="lmtcfe,lmtcfe+correction,lmtcfe+target,lmtcfe+correction+projection,"
+                                           "paper,wachter,dice")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=RESULTS)
     args = parser.parse_args(argv)
@@ -308,6 +312,8 @@ def main(argv=None):
         runs = {
             "lmtcfe": lambda: run_library(app, args.beta),
             "lmtcfe+correction": lambda: run_library(app, args.beta, args.correction_rounds),
+            "lmtcfe+target": lambda: run_library(app, args.beta, args.correction_rounds,
+                                                 target_rounds=args.target_rounds),
             "lmtcfe+correction+projection": lambda: run_library(app, args.beta, args.correction_rounds,
                                                                 app.projection, repeats=1),
             "paper": lambda: run_paper(_first(app, args.paper_states), args.beta, args.paper_leaves),
@@ -332,7 +338,8 @@ def main(argv=None):
             c["speedup"] = rate["lmtcfe"] / rate["paper"]
             comparisons[name] = c
             print(json.dumps({"benchmark": "compare", "app": name, "library_vs_paper": c}), flush=True)
-    meta = {"beta": args.beta, "correction_rounds": args.correction_rounds, "paper_leaves": args.paper_leaves,
+    meta = {"beta": args.beta, "correction_rounds": args.correction_rounds,
+            "target_rounds": args.target_rounds, "paper_leaves": args.paper_leaves,
             "seed": args.seed, "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
             "machine": platform.machine(), "load_average": [round(v, 2) for v in os.getloadavg()]}
     os.makedirs(args.out, exist_ok=True)

@@ -50,7 +50,8 @@ explain:                     # `lmtcfe explain pendulum [--config configs/pendul
   alpha: 1.0
   beta: 1.0
   sparsity: 0.0
-  correction_rounds: 0   # rounds re-solving each counterfactual's leaf with its model shifted onto the black box
+  correction_rounds: 0      # Gauss-Newton rounds on the black box in each counterfactual's leaf (4 helps)
+  target_rounds: 0          # target mode: trust-region rounds for counterfactuals still missing the target (16 helps)
   seed: 0                    # of the on-policy rollouts
   episode_length: 200
   policy: null               # policy file; null: the shipped one

@@ -141,6 +141,9 @@ def _common(config: dict) -> dict:
     for key in ("alpha", "beta", "sparsity"):
         c[key] = _float(key, c[key], 0.0)
     c["correction_rounds"] = _int("correction_rounds", c["correction_rounds"], 0)
+    c["target_rounds"] = _int("target_rounds", c["target_rounds"], 0)
+    if c["target_rounds"] and c["mode"] != "target":
+        raise ConfigError("target_rounds moves counterfactuals to the target: set mode=target")
     c["seed"] = _int("seed", c["seed"], 0)
     c["examples"] = _int("examples", c["examples"], 0)
     c["out"] = _optional_str("out", c["out"])
@@ -151,7 +154,7 @@ def _common(config: dict) -> dict:
 SYNTHETIC_DEFAULTS = {
     "features": 4, "outputs": 2, "leaves": 128, "fit_rounds": 2, "fit_samples": 20000,
     "states": 4096, "mode": "contrast", "target": None, "num_explanations": 1,
-    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0,
+    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0, "target_rounds": 0,
     "seed": 0, "examples": 3, "out": None,
 }
 
@@ -193,7 +196,7 @@ def prepare_synthetic(config: dict, progress=None) -> Job:
 PENDULUM_DEFAULTS = {
     "view": "xy", "states": 10000, "mode": "contrast", "target": None, "target_shift": 0.5,
     "target_tolerance": 0.05, "feasibility": "auto", "output_bounds": None, "num_explanations": 1,
-    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0,
+    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0, "target_rounds": 0,
     "seed": 0, "episode_length": 200, "policy": None, "surrogate": None, "examples": 3,
     "figure_states": 6, "out": "lmtcfe_out/pendulum_{view}_{mode}",
 }
@@ -508,7 +511,7 @@ DOCKING_DEFAULTS = {
     "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False, "feasibility": "none",
     "output_bounds": None,
     "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
-    "correction_rounds": 0, "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
+    "correction_rounds": 0, "target_rounds": 0, "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
     "out": "lmtcfe_out/docking_{mode}",
 }
 DOCKING_FILE_SECTIONS = ("seed", "env", "episode_length", "harbour", "network",
@@ -648,7 +651,8 @@ def get(name: str) -> Application:
 def _explain_kwargs(c: dict, black_box) -> dict:
     return dict(mode=c["mode"], black_box=black_box, candidates=c["candidates"],
                 num_explanations=c["num_explanations"], alpha=c["alpha"], beta=c["beta"],
-                sparsity=c["sparsity"], correction_rounds=c["correction_rounds"])
+                sparsity=c["sparsity"], correction_rounds=c["correction_rounds"],
+                target_rounds=c["target_rounds"])
 
 
 def _quiet_brax_import():

@@ -50,7 +50,7 @@ def test_leaf_box_is_the_trees_closed_box(small_tree):
 
 
 def test_compare_runs_every_method_on_the_same_states(tmp_path):
-    methods = "lmtcfe,lmtcfe+correction,lmtcfe+correction+projection,paper,wachter"
+    methods = "lmtcfe,lmtcfe+correction,lmtcfe+target,lmtcfe+correction+projection,paper,wachter"
     compare.main(["--states", "16", "--methods", methods, "--out", str(tmp_path)])
     out = json.loads((tmp_path / "compare.json").read_text())
     rows = {(r["app"], r["method"]): r for r in out["rows"]}
@@ -64,5 +64,6 @@ def test_compare_runs_every_method_on_the_same_states(tmp_path):
         assert against["max_J_excess"] <= compare.J_TOLERANCE
         assert rows[app, "lmtcfe+correction"]["J_black_box_median"] <= rows[app, "lmtcfe"]["J_black_box_median"] + 1e-9
         assert rows[app, "lmtcfe+correction+projection"]["feasible"] == 1.0
+        assert rows[app, "lmtcfe+target"]["validity"] >= rows[app, "lmtcfe+correction"]["validity"]
     assert (tmp_path / "compare.md").read_text().count("| lmtcfe |") == 2
     assert (tmp_path / "compare.png").stat().st_size > 0
