@@ -323,6 +323,21 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         upper_active = lower_active = jnp.zeros(n, bool)
 
     def kkt(d, pinned, sign, upper_active, lower_active):
+        # Factor once with a small ridge on the Hessian (the reduced Hessian is singular
+        # when more coordinates are free than there are outputs), then refine against the
+        # exact system so the ridge does not bias the step.
+        ridge = jnp.where(pinned, 0.0, 1e-6 * (1 + jnp.max(jnp.abs(jnp.diag(hessian)))))
+        if not output_bounded:
+            # No output bound is active: the free block of the Hessian alone, symmetric
+            # positive definite with the ridge, so an unrolled Cholesky (elementwise
+            # arithmetic, far faster on CPU than a batched LAPACK LU of the whole KKT system).
+            free = ~pinned
+            exact = jnp.where(free[:, None] & free[None, :], hessian, 0.0) + jnp.diag(pinned.astype(hessian.dtype))
+            rhs = jnp.where(free, -w * sign - grad0 - hessian @ jnp.where(pinned, d, 0.0), d)
+            factor = _cholesky(exact + jnp.diag(ridge))
+            solution = _cholesky_solve(factor, rhs)
+            solution = solution + _cholesky_solve(factor, rhs - exact @ solution)
+            return solution, jnp.zeros(n, d.dtype)
         active = upper_active | lower_active
         bound = jnp.where(upper_active, jnp.where(finite_hi, p.e_upper, 0.0),
                           jnp.where(finite_lo, p.e_lower, 0.0))
@@ -333,10 +348,6 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         rhs = jnp.concatenate([jnp.where(pinned, d, -w * sign - grad0),
                                jnp.where(active, bound - p.e0, 0.0)])
         system = jnp.concatenate([top, bottom], axis=0)
-        # Factor once with a small ridge on the Hessian (the reduced Hessian is singular
-        # when more coordinates are free than there are outputs), then refine against the
-        # exact system so the ridge does not bias the step.
-        ridge = jnp.where(pinned, 0.0, 1e-6 * (1 + jnp.max(jnp.abs(jnp.diag(hessian)))))
         factors = jax.scipy.linalg.lu_factor(system + jnp.diag(jnp.concatenate([ridge, jnp.zeros(n)])))
         solution = jax.scipy.linalg.lu_solve(factors, rhs)
         solution = solution + jax.scipy.linalg.lu_solve(factors, rhs - system @ solution)
@@ -409,6 +420,33 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     ok_start = output_bounds_met(p, wts, e_start) | (not output_bounded)
     better = ok_new & (~ok_start | (objective(p, x_new, wts) <= objective(p, start, wts)))
     return jnp.where(better, x_new, start)
+
+
+def _cholesky(a: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of a small symmetric positive definite (m, m) matrix, column
+    by column in elementwise arithmetic: (m, m), column j holding L[:, j]."""
+    m = a.shape[0]
+    rows = jnp.arange(m)
+    columns = []
+    for j in range(m):
+        v = a[:, j]
+        for k, col in enumerate(columns):
+            v = v - col * col[j]
+        columns.append(jnp.where(rows >= j, v / jnp.sqrt(jnp.maximum(v[j], 1e-30)), 0.0))
+    return jnp.stack(columns, axis=1)
+
+
+def _cholesky_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """x with L L^T x = b, for the factor L of :func:`_cholesky` and b (m,)."""
+    m = b.shape[0]
+    y, rest = [], b
+    for j in range(m):  # forward: L y = b, column-oriented
+        y.append(rest[j] / factor[j, j])
+        rest = rest - factor[:, j] * y[j]
+    x = jnp.zeros_like(b)
+    for j in reversed(range(m)):  # backward: L^T x = y (x is zero beyond what is solved)
+        x = x.at[j].set((y[j] - factor[:, j] @ x) / factor[j, j])
+    return x
 
 
 def _snap(p: LeafProblem, wts: Weights, d: jax.Array) -> jax.Array:

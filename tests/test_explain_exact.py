@@ -21,6 +21,7 @@ import functools
 import itertools
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -468,3 +469,17 @@ def test_candidates_k(name, ordering):
         ok = np.abs(J - want) <= TOL * (1 + np.abs(want))
     assert ok[clear].mean() >= FRACTION, "\n".join(
         _fmt(case, b, J[b], want[b], leaf[b]) for b in np.flatnonzero(clear & ~ok)[:10])
+
+
+@pytest.mark.parametrize("m", [1, 3, 8])
+def test_unrolled_cholesky_solves_spd_systems(m):
+    from lmtcfe_jax.solve import _cholesky, _cholesky_solve
+    rng = np.random.default_rng(m)
+    a = rng.normal(size=(m, m + 2))
+    spd = (a @ a.T + 0.1 * np.eye(m)).astype(np.float32)
+    b = rng.normal(size=m).astype(np.float32)
+    factor = np.asarray(_cholesky(jnp.asarray(spd)))
+    np.testing.assert_allclose(factor @ factor.T, spd, rtol=1e-4, atol=1e-4)
+    assert np.all(np.triu(factor, 1) == 0)
+    np.testing.assert_allclose(np.asarray(_cholesky_solve(jnp.asarray(factor), jnp.asarray(b))),
+                               np.linalg.solve(spd.astype(np.float64), b), rtol=1e-3, atol=1e-4)
