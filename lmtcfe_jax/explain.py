@@ -395,7 +395,7 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
         coef, intercept = tree.coef, tree.intercept
     else:
         coef, intercept = tree.coef[cand], tree.intercept[cand]
-    bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts)
+    bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
     problem = jax.vmap(leaf_problem, (None, 0, 0, 0, None))

@@ -107,9 +107,39 @@ def objective_of_error(dx: jax.Array, e: jax.Array, wts: Weights) -> jax.Array:
             + wts.sparsity * jnp.sum(changed, axis=-1))
 
 
+def single_output_move(e0: jax.Array, c: jax.Array, d_lower: jax.Array, d_upper: jax.Array,
+                       feature: jax.Array, gain: jax.Array) -> jax.Array:
+    """Exact minimiser d of sum_j w_j |d_j| + gain (e0 + c.d)^2 over d_lower <= d <= d_upper
+    (gain >= 0), broadcasting over leading axes: e0 (...), c, d_lower, d_upper (..., m),
+    feature w (m,). Returns (..., m).
+
+    From d0 = clip(0, box), reaching a change t of c.d towards the target costs a
+    piecewise-linear convex amount: coordinates are used in order of cost per unit of
+    output, w_j/|c_j|, each up to its room in the box. The optimum stops where that
+    marginal cost meets the marginal gain 2 gain |E - t| (E the residual at d0). Each
+    coordinate's share follows from the room of the cheaper ones, no sort needed.
+    """
+    d0 = jnp.clip(0.0, d_lower, d_upper)
+    residual = e0 + jnp.sum(c * d0, axis=-1)
+    direction = -jnp.sign(residual)[..., None]                     # move c.d this way
+    towards = direction * jnp.sign(c)                              # each d_j's direction
+    room = jnp.where(towards > 0, d_upper - d0, d0 - d_lower) * jnp.abs(c)
+    room = jnp.where(c != 0, room, 0.0)
+    safe_c = jnp.where(c != 0, jnp.abs(c), 1.0)
+    ratio = jnp.where(c != 0, feature / safe_c, jnp.inf)
+    index = jnp.arange(c.shape[-1])
+    before, after = ratio[..., None, :], ratio[..., :, None]
+    cheaper = (before < after) | ((before == after) & (index[None, :] < index[:, None]))
+    used_before = jnp.sum(jnp.where(cheaper, room[..., None, :], 0.0), axis=-1)
+    slope = 2 * gain
+    stop = jnp.abs(residual)[..., None] - jnp.where(slope > 0, ratio / jnp.where(slope > 0, slope, 1.0), jnp.inf)
+    used = jnp.clip(stop - used_before, 0.0, room)
+    return d0 + jnp.where(c != 0, towards * used / safe_c, 0.0)
+
+
 def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
                  coef: jax.Array, intercept: jax.Array, feasible: jax.Array,
-                 cons: Constraints, wts: Weights) -> jax.Array:
+                 cons: Constraints, wts: Weights, contrast: bool) -> jax.Array:
     """Lower bounds on J for S states over K leaves at once, +inf where a leaf is
     infeasible or cannot meet the output bounds; used to skip leaves that cannot win.
 
@@ -120,7 +150,10 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     With gap the distance from x to the box and t_j >= 0 the move beyond the box point
     nearest x, J = base + sum_j w_j t_j + q sum_i v_i e_i^2 with base the cost of
     reaching the box. Each e_i ranges over an exact interval. Target (q > 0): each e_i^2
-    is at least its minimum over that interval. Contrast (q < 0): |e_i| <= a_i +
+    is at least its minimum over that interval; and for a unit vector u, sum_i v_i e_i^2
+    >= (u . V^1/2 e)^2, so J is at least the exact minimum of the one-output problem in
+    that direction (:func:`single_output_move`), taken along each output's axis and
+    along V^1/2 e at the box point nearest x. Contrast (q < 0): |e_i| <= a_i +
     sum_j |C_ij| t_j <= M_i (a_i = |e_i| at the nearest point), so e_i^2 <= M_i (a_i +
     |C_i| t), a bound linear in t that is minimised coordinate by coordinate.
     """
@@ -138,7 +171,10 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     reachable = jnp.all(e_lo <= e_hi, axis=-1)
     sq_max = jnp.maximum(e_lo * e_lo, e_hi * e_hi)
     sq_min = jnp.where((e_lo <= 0) & (e_hi >= 0), 0.0, jnp.minimum(e_lo * e_lo, e_hi * e_hi))
-    if_convex = base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1)
+    if not contrast:
+        bound = jnp.maximum(base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1),
+                            _projected_bound(xs, rs, lower, upper, coef, intercept, base, moved, wts))
+        return jnp.where(feasible & reachable, bound, jnp.inf)
 
     near = jnp.clip(xs, lower, upper)
     a = jnp.abs(jnp.sum(coef * near[..., None, :], axis=-1) + intercept - rs)
@@ -146,7 +182,31 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     room = jnp.where(jnp.isfinite(room), room, 0.0)
     peak = jnp.minimum(a + jnp.sum(abs_coef * room[..., None, :], axis=-1), jnp.sqrt(sq_max))
     slope = wts.feature + wts.quadratic * jnp.sum((wts.output * peak)[..., None] * abs_coef, axis=-2)
-    if_concave = (base + wts.quadratic * jnp.sum(wts.output * peak * a, axis=-1)
-                  + jnp.sum(jnp.minimum(0.0, slope * room + wts.sparsity * ~moved), axis=-1))
-    bound = jnp.where(wts.quadratic < 0, if_concave, if_convex)
+    bound = (base + wts.quadratic * jnp.sum(wts.output * peak * a, axis=-1)
+             + jnp.sum(jnp.minimum(0.0, slope * room + wts.sparsity * ~moved), axis=-1))
     return jnp.where(feasible & reachable, bound, jnp.inf)
+
+
+def _projected_bound(xs, rs, lower, upper, coef, intercept, base, moved, wts):
+    """Target mode: the largest one-output bound (see :func:`lower_bounds`), shrunk by a
+    relative 1e-6 for the float32 rounding of its exact minimum: (S, K)."""
+    d_lower, d_upper = lower - xs, upper - xs                              # (S, K, m)
+    root_v = jnp.sqrt(wts.output)
+    e0 = root_v * (jnp.sum(coef * xs[..., None, :], axis=-1) + intercept - rs)   # (S, K, n), V^1/2 e at x
+    scaled = root_v[:, None] * coef                                        # V^1/2 C
+    near = jnp.clip(0.0, d_lower, d_upper)
+    e_near = e0 + jnp.sum(scaled * near[..., None, :], axis=-1)
+    n = e0.shape[-1]
+    directions = [jnp.eye(n, dtype=e0.dtype)[i] for i in range(n)]
+    if n > 1:
+        directions.append(e_near / (jnp.linalg.norm(e_near, axis=-1, keepdims=True) + 1e-30))
+    forced = wts.sparsity * jnp.sum(moved, axis=-1)                      # L0 of reaching the box
+    best = jnp.full(base.shape, -jnp.inf, base.dtype)
+    for u in directions:
+        e_u = jnp.sum(u * e0, axis=-1)
+        c_u = jnp.sum(u[..., None] * scaled, axis=-2)                       # (S, K, m)
+        d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, wts.feature, wts.quadratic), d_lower, d_upper)
+        e = e_u + jnp.sum(c_u * d, axis=-1)
+        value = jnp.sum(wts.feature * jnp.abs(d), axis=-1) + wts.quadratic * e * e + forced
+        best = jnp.maximum(best, value)
+    return best * (1 - 1e-6)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lmtcfe_jax.problem import LeafProblem, Weights, objective
+from lmtcfe_jax.problem import LeafProblem, Weights, objective, single_output_move
 
 
 class SolverOptions(NamedTuple):
@@ -150,32 +150,11 @@ def vertex_search(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
 
 
 def single_output_target(p: LeafProblem, wts: Weights) -> jax.Array:
-    """Exact minimiser for target mode with one output, no output bounds, no L0: (m,).
-
-    From d0 = clip(0, box - x), reaching a change t of c.d towards the target costs a
-    piecewise-linear convex amount: coordinates are used in order of cost per unit of
-    output, w_j/|c_j|, each up to its room in the box. The optimum stops where that
-    marginal cost meets the marginal gain 2 beta v |E - t| (E the residual at d0). Each
-    coordinate's share follows from the room of the cheaper ones, no sort needed.
-    """
-    d_lower, d_upper = p.lower - p.x, p.upper - p.x
-    d0 = jnp.clip(0.0, d_lower, d_upper)
-    c = p.coef[0]
-    residual = p.e0[0] + c @ d0
-    direction = -jnp.sign(residual)                                # move c.d this way
-    towards = direction * jnp.sign(c)                              # each d_j's direction
-    room = jnp.where(towards > 0, d_upper - d0, d0 - d_lower) * jnp.abs(c)
-    room = jnp.where(c != 0, room, 0.0)
-    ratio = jnp.where(c != 0, wts.feature / jnp.where(c != 0, jnp.abs(c), 1.0), jnp.inf)
-    m = c.shape[0]
-    index = jnp.arange(m)
-    cheaper = (ratio[None, :] < ratio[:, None]) | ((ratio[None, :] == ratio[:, None]) & (index[None, :] < index[:, None]))
-    used_before = jnp.sum(jnp.where(cheaper, room[None, :], 0.0), axis=1)
-    gain = 2 * wts.quadratic * wts.output[0]
-    stop = jnp.abs(residual) - jnp.where(gain > 0, ratio / jnp.where(gain > 0, gain, 1.0), jnp.inf)
-    used = jnp.clip(stop - used_before, 0.0, room)
-    move = jnp.where(c != 0, towards * used / jnp.where(c != 0, jnp.abs(c), 1.0), 0.0)
-    return jnp.clip(p.x + d0 + move, p.lower, p.upper)
+    """Exact minimiser for target mode with one output, no output bounds, no L0: (m,)
+    (see :func:`lmtcfe_jax.problem.single_output_move`)."""
+    move = single_output_move(p.e0[0], p.coef[0], p.lower - p.x, p.upper - p.x, wts.feature,
+                              wts.quadratic * wts.output[0])
+    return jnp.clip(p.x + move, p.lower, p.upper)
 
 
 def subset_enumeration(p: LeafProblem, wts: Weights, solve) -> jax.Array:

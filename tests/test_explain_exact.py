@@ -21,6 +21,7 @@ import functools
 import itertools
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -483,3 +484,32 @@ def test_unrolled_cholesky_solves_spd_systems(m):
     assert np.all(np.triu(factor, 1) == 0)
     np.testing.assert_allclose(np.asarray(_cholesky_solve(jnp.asarray(factor), jnp.asarray(b))),
                                np.linalg.solve(spd.astype(np.float64), b), rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.parametrize("case", REF_CASES, ids=lambda c: "-".join(map(str, c)))
+def test_lower_bounds_never_exceed_a_leafs_optimum(case):
+    """The branch and bound's per-leaf bounds (the one-output projections in target mode)
+    are below the reference optimum of every leaf, so no leaf that could win is skipped."""
+    from lmtcfe_jax.problem import Constraints, Weights, feasible_box, lower_bounds
+
+    seed, m, n, mode, lam, imm, bounded = case
+    prob, S, Rr, _ = _reference_problem(seed, m, n, mode, lam, imm, bounded)
+    J, _ = R.leaf_optima(prob, S, Rr)
+    tree, _ = random_tree(100 + seed, m=m, n=n, num_leaves=10)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    cons = Constraints(f32(tree.data_lower), f32(tree.data_upper), f32(prob.out_lo), f32(prob.out_hi),
+                       jnp.asarray(prob.immutable))
+    quadratic = -prob.alpha if mode == "contrast" else prob.beta
+    wts = Weights(f32(prob.w), f32(prob.v), f32(prob.change_tol), jnp.float32(quadratic), jnp.float32(lam))
+    x, r = f32(S), f32(Rr)
+    boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, None, 0, None))
+    lower, upper, ok = boxes(tree, jnp.arange(tree.num_leaves), x, cons)
+    bound = np.asarray(lower_bounds(x, r, lower, upper, tree.coef, tree.intercept, ok, cons, wts,
+                                    contrast=mode == "contrast"), np.float64)
+    finite = np.isfinite(J)
+    assert finite.any()
+    assert np.all(bound[finite] <= J[finite] + 1e-5 * (1 + np.abs(J[finite]))), (
+        np.max(bound[finite] - J[finite]))
+    if mode == "target" and lam == 0 and not bounded and n == 1:
+        # One output, no L0, no output bounds: the projection bound is the optimum itself.
+        np.testing.assert_allclose(bound[finite], J[finite], rtol=1e-4, atol=1e-5)
