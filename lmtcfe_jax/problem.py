@@ -152,8 +152,10 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     reaching the box. Each e_i ranges over an exact interval. Target (q > 0): each e_i^2
     is at least its minimum over that interval; and for a unit vector u, sum_i v_i e_i^2
     >= (u . V^1/2 e)^2, so J is at least the exact minimum of the one-output problem in
-    that direction (:func:`single_output_move`), taken along each output's axis and
-    along V^1/2 e at the box point nearest x. Contrast (q < 0): |e_i| <= a_i +
+    that direction (:func:`single_output_move`), taken along V^1/2 e at the box point
+    nearest x (exact with one output and no L0; on the docking tree this cut the leaves
+    left open from 44 to 6 per state, and each output's axis as well, to 5, for 2.6x the
+    cost). Contrast (q < 0): |e_i| <= a_i +
     sum_j |C_ij| t_j <= M_i (a_i = |e_i| at the nearest point), so e_i^2 <= M_i (a_i +
     |C_i| t), a bound linear in t that is minimised coordinate by coordinate.
     """
@@ -173,7 +175,7 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     sq_min = jnp.where((e_lo <= 0) & (e_hi >= 0), 0.0, jnp.minimum(e_lo * e_lo, e_hi * e_hi))
     if not contrast:
         bound = jnp.maximum(base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1),
-                            _projected_bound(xs, rs, lower, upper, coef, intercept, base, moved, wts))
+                            _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts))
         return jnp.where(feasible & reachable, bound, jnp.inf)
 
     near = jnp.clip(xs, lower, upper)
@@ -187,26 +189,20 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     return jnp.where(feasible & reachable, bound, jnp.inf)
 
 
-def _projected_bound(xs, rs, lower, upper, coef, intercept, base, moved, wts):
-    """Target mode: the largest one-output bound (see :func:`lower_bounds`), shrunk by a
-    relative 1e-6 for the float32 rounding of its exact minimum: (S, K)."""
+def _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts):
+    """Target mode: the one-output bound along V^1/2 e at the box point nearest x (see
+    :func:`lower_bounds`), shrunk by a relative 1e-6 for the float32 rounding of its exact
+    minimum: (S, K)."""
     d_lower, d_upper = lower - xs, upper - xs                              # (S, K, m)
     root_v = jnp.sqrt(wts.output)
     e0 = root_v * (jnp.sum(coef * xs[..., None, :], axis=-1) + intercept - rs)   # (S, K, n), V^1/2 e at x
     scaled = root_v[:, None] * coef                                        # V^1/2 C
-    near = jnp.clip(0.0, d_lower, d_upper)
-    e_near = e0 + jnp.sum(scaled * near[..., None, :], axis=-1)
-    n = e0.shape[-1]
-    directions = [jnp.eye(n, dtype=e0.dtype)[i] for i in range(n)]
-    if n > 1:
-        directions.append(e_near / (jnp.linalg.norm(e_near, axis=-1, keepdims=True) + 1e-30))
-    forced = wts.sparsity * jnp.sum(moved, axis=-1)                      # L0 of reaching the box
-    best = jnp.full(base.shape, -jnp.inf, base.dtype)
-    for u in directions:
-        e_u = jnp.sum(u * e0, axis=-1)
-        c_u = jnp.sum(u[..., None] * scaled, axis=-2)                       # (S, K, m)
-        d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, wts.feature, wts.quadratic), d_lower, d_upper)
-        e = e_u + jnp.sum(c_u * d, axis=-1)
-        value = jnp.sum(wts.feature * jnp.abs(d), axis=-1) + wts.quadratic * e * e + forced
-        best = jnp.maximum(best, value)
-    return best * (1 - 1e-6)
+    e_near = e0 + jnp.sum(scaled * jnp.clip(0.0, d_lower, d_upper)[..., None, :], axis=-1)
+    u = e_near / (jnp.linalg.norm(e_near, axis=-1, keepdims=True) + 1e-30) if e0.shape[-1] > 1 else 1.0
+    e_u = jnp.sum(u * e0, axis=-1)
+    c_u = jnp.sum(u[..., None] * scaled, axis=-2) if e0.shape[-1] > 1 else scaled[..., 0, :]
+    d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, wts.feature, wts.quadratic), d_lower, d_upper)
+    e = e_u + jnp.sum(c_u * d, axis=-1)
+    value = (jnp.sum(wts.feature * jnp.abs(d), axis=-1) + wts.quadratic * e * e
+             + wts.sparsity * jnp.sum(moved, axis=-1))                     # the L0 of reaching the box
+    return value * (1 - 1e-6)
