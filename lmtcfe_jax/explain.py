@@ -94,7 +94,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
             feasibility=None, target_tolerance: float = 0.05, correction_rounds: int = 0,
-            target_rounds: int = 0, state_chunk: int = 32, leaf_chunk: int = 2, solver: SolverOptions = SolverOptions(),
+            target_rounds: int = 0, state_chunk: int | str = "auto", leaf_chunk: int | str = "auto", solver: SolverOptions = SolverOptions(),
             devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
@@ -150,9 +150,13 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         target is kept over one with a lower J; between two that miss, the nearer. Like
         Wachter et al.'s raising of the output weight, this trades J for validity.
         Chunks whose targets are all met skip the round.
-      state_chunk: states solved together (memory and straggler control).
+      state_chunk: states solved together (memory and straggler control); "auto": about
+        2^20 / (leaves * m^2), a power of two in 32..256 (the bounds' work per chunk
+        stays near cache size: 256 for the pendulum's tree, 32 for the docking vessel's).
       leaf_chunk: leaf slots per state in a branch-and-bound step (a step solves
-        ``state_chunk * leaf_chunk`` leaves, dealt to the states with open leaves).
+        ``state_chunk * leaf_chunk`` leaves, dealt to the states with open leaves);
+        "auto": 1 where the bounds are exact (target mode, one output, no L0, no output
+        bounds: one solve usually ends a state's search), else 2.
       solver: :class:`SolverOptions`.
       devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh);
         default all local devices, for batches of at least ``state_chunk`` states per
@@ -226,6 +230,13 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     cons = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m))
     f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
     o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
+    if state_chunk == "auto":
+        state_chunk = int(np.clip(2 ** np.floor(np.log2(2 ** 20 / (L * max(m, 2) ** 2))), 32, 256))
+    if leaf_chunk == "auto":
+        leaf_chunk = 1 if (mode == "target" and n == 1 and sparsity == 0 and output_bounds is None) else 2
+    for name, value in (("state_chunk", state_chunk), ("leaf_chunk", leaf_chunk)):
+        if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"expected {name} to be 'auto' or an int >= 1, got {value!r}")
     state_chunk = max(1, min(int(state_chunk), B))
     devices_default = devices is None
     static = dict(

@@ -42,6 +42,8 @@ def setup():
     (dict(correction_rounds=2), ValueError, "correction_rounds corrects the surrogate with the black box"),
     (dict(correction_rounds=-1, black_box=lambda x: x[:, :2]), ValueError, "correction_rounds to be an int"),
     (dict(target_rounds=2.5), ValueError, "target_rounds to be an int"),
+    (dict(state_chunk=0), ValueError, "state_chunk to be 'auto' or an int"),
+    (dict(leaf_chunk="many"), ValueError, "leaf_chunk to be 'auto' or an int"),
     (dict(target_rounds=2, black_box=lambda x: x[:, :2]), ValueError, "target_rounds moves counterfactuals"),
     (dict(target_rounds=2, mode="target", target=[0.0, 0.0]), ValueError, "target_rounds moves counterfactuals"),
 ])

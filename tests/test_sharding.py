@@ -15,8 +15,9 @@ PROBLEM = textwrap.dedent("""
     tree = fit_tree(f, 3, 32, num_samples=4000, seed=6)
     states = np.random.default_rng(7).uniform(-1, 1, (203, 3)).astype(np.float32)
     states[5] = np.nan
-    CASES = (dict(mode="contrast", black_box=f, num_explanations=2),
-             dict(mode="target", target=[0.3, -0.2], sparsity=0.1))
+    # state_chunk=32: batches of 4 x 32 states or more are split across the devices.
+    CASES = (dict(mode="contrast", black_box=f, num_explanations=2, state_chunk=32),
+             dict(mode="target", target=[0.3, -0.2], sparsity=0.1, state_chunk=32))
     FIELDS = ("x_cf", "objective", "leaf", "status", "y_cf_tree", "valid")
 """)
 
