@@ -84,6 +84,7 @@ class Explanation:
 
 _MODES = ("contrast", "target")
 FEASIBILITY_TOLERANCE = 1e-4
+TARGET_CHUNK = 32  # states per chunk of the target rounds
 TRUST_RADIUS = 0.1  # target_rounds: the first trust region, feature scales each way
 _ORDERINGS = ("tree", "box")
 
@@ -337,12 +338,21 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     y_cf_bb = gap = met = j_bb = None
     if black_box is not None:
         y_cf_bb = _black_box_at(black_box, x_cf, valid, x, tree.num_outputs)
-    if correction_rounds or target_rounds:
-        correct = functools.partial(
-            _correct_chunk, tree, black_box=black_box, rounds=correction_rounds, target_rounds=target_rounds,
-            cons=cons, wts=wts, solver=solver, contrast=contrast, output_bounded=output_bounded, sparse=sparse,
-            feasibility=feasibility, output_scale=output_scale, target_tolerance=target_tolerance)
-        x_cf, leaf, valid, y_cf_bb = _map_chunks(correct, (x, r, x_cf, leaf, valid, y_cf_bb), state_chunk)
+    correct = functools.partial(
+        _correct_chunk, tree, black_box=black_box, by_target=target_rounds > 0, cons=cons, wts=wts,
+        solver=solver, contrast=contrast, output_bounded=output_bounded, sparse=sparse,
+        feasibility=feasibility, output_scale=output_scale, target_tolerance=target_tolerance)
+    if correction_rounds:
+        x_cf, leaf, valid, y_cf_bb = _map_chunks(functools.partial(correct, rounds=correction_rounds, target_rounds=0),
+                                                 (x, r, x_cf, leaf, valid, y_cf_bb), state_chunk)
+    if target_rounds:
+        # Only the states with no explanation meeting the target, gathered into small
+        # chunks (a round is skipped in a chunk once all its targets are met).
+        met = _meets_target(y_cf_bb, target, cons, output_bounded, output_scale, target_tolerance)
+        missed = jnp.any(valid, axis=1) & ~jnp.any(valid & met, axis=1)
+        x_cf, leaf, valid, y_cf_bb = _map_selected_chunks(
+            functools.partial(correct, rounds=0, target_rounds=target_rounds),
+            (x, r), (x_cf, leaf, valid, y_cf_bb), missed, TARGET_CHUNK)
     nan = jnp.float32(jnp.nan)
     x_cf = jnp.where(valid[..., None], x_cf, nan)
     leaf = jnp.where(valid, leaf, -1)
@@ -494,14 +504,14 @@ def _meets_target(y, target, cons, output_bounded, output_scale, target_toleranc
     return jnp.all(inside, axis=-1)
 
 
-def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, target_rounds, cons, wts,
-                   solver, contrast, output_bounded, sparse, feasibility, output_scale, target_tolerance):
+def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, target_rounds, by_target, cons,
+                   wts, solver, contrast, output_bounded, sparse, feasibility, output_scale, target_tolerance):
     """Black-box correction of S states' k counterfactuals: ``rounds`` Gauss-Newton rounds
     in the leaf box (``correction_rounds``), then ``target_rounds`` trust-region rounds on
     those that miss the target, from the counterfactuals and from the state (see
     ``target_rounds``). x: (S, m), r: (S, n), x_cf: (S, k, m), leaf, valid: (S, k), y_bb:
     (S, k, n) the black box at x_cf. Returns x_cf, leaf, valid, y_bb, best first by the
-    black-box objective (those meeting the target first with ``target_rounds``)."""
+    black-box objective (with ``by_target``, those meeting the target first)."""
     S, k, m = x_cf.shape
     n = r.shape[1]
     per_slot = jax.vmap(leaf_problem, (None, 0, None, None, None))
@@ -516,7 +526,7 @@ def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, ta
         return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
 
     def miss(y):  # how far the target is missed, in output scales (0 where met)
-        if not target_rounds:
+        if not by_target:
             return jnp.zeros(y.shape[:2])
         if output_bounded:
             outside = jnp.maximum(cons.output_lower - y, y - cons.output_upper)
@@ -619,6 +629,29 @@ def _map_chunks(fn, args, chunk):
     padded = [_pad_rows(a, pad).reshape((num, chunk) + a.shape[1:]) for a in args]
     out = jax.lax.map(lambda xs: fn(*xs), tuple(padded))
     return jax.tree_util.tree_map(lambda a: a.reshape((num * chunk,) + a.shape[2:])[:B], out)
+
+
+def _map_selected_chunks(fn, inputs, outputs, selected, chunk):
+    """fn(*inputs, *outputs) -> outputs on the rows where ``selected`` (B,), gathered into
+    chunks of ``chunk`` rows so the work follows how many are selected; the other rows
+    keep ``outputs``."""
+    B = selected.shape[0]
+    order = jnp.argsort(~selected, stable=True)                     # the selected rows first
+    num = -(-B // chunk)
+    pad = num * chunk - B
+    gather = lambda a: _pad_rows(a[order], pad).reshape((num, chunk) + a.shape[1:])
+    ins, outs = [gather(a) for a in inputs], [gather(a) for a in outputs]
+    count = -(-jnp.sum(selected) // chunk)
+
+    def body(state):
+        i, outs = state
+        take = lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
+        new = fn(*[take(a) for a in ins], *[take(a) for a in outs])
+        return i + 1, [jax.lax.dynamic_update_index_in_dim(a, b, i, 0) for a, b in zip(outs, new)]
+
+    _, outs = jax.lax.while_loop(lambda state: state[0] < count, body, (jnp.int32(0), outs))
+    back = jnp.argsort(order)
+    return tuple(a.reshape((num * chunk,) + a.shape[2:])[:B][back] for a in outs)
 
 
 def _call_black_box(black_box, x, n):

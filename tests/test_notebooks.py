@@ -113,6 +113,7 @@ def _docking_namespace(printed: str, namespace: dict) -> None:
         np.testing.assert_array_equal(np.asarray(r.x_cf[:, 0, 3:5])[valid], states[valid, 3:5])
     corrections = {label: (met, pose) for label, _, met, pose in namespace["correction_table"]}
     assert corrections["corrected, pose-consistent"][1] == 1.0
+    assert corrections["corrected, target rounds"][0] >= corrections["corrected"][0]
     assert len(namespace["fig"].axes) >= 1 and len(namespace["fig2"].axes) >= 1
 
 
@@ -140,7 +141,7 @@ NOTEBOOKS = [
               "docking_sampler", "FidelityReport", 'mode in ("contrast", "target")',
               "docking_targets", "immutable in (None, [3, 4])", "docking_pose_feasibility",
               "change_rows", "format_change_table", "plot_explanations", "LMTCFE_NB_STATES",
-              "correction_rounds=4", "DockingPose",
+              "correction_rounds=4", "target_rounds=16", "DockingPose",
               "LMTCFE_NB_EPISODES"),
              _docking_outputs, _docking_namespace),
 ]
