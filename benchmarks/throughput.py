@@ -1,6 +1,6 @@
 """States explained per second on synthetic trees of the paper's sizes.
 
-    python benchmarks/throughput.py [--states 4096] [--repeats 3] [--host-devices 2]
+    python benchmarks/throughput.py [--states 4096] [--repeats 3] [--host-devices 2 --out benchmarks/results/throughput_2dev.json]
 
 Prints one JSON line per configuration (and writes them to
 benchmarks/results/throughput.json): compile time, states/s for a batch with
