@@ -31,6 +31,9 @@ import jax.numpy as jnp
 from lmtcfe_jax.tree import FlatTree
 
 CHANGE_TOLERANCE = 1e-6  # in feature scales
+# Target-mode bounds: the projection bound costs m^2 per leaf; above this m it cost more
+# than it saved (scaling.py, 256 leaves, target: m = 16 24.3k states/s without, 10.7k with).
+MAX_PROJECTED_DIM = 12
 
 
 class Weights(NamedTuple):
@@ -174,8 +177,9 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     sq_max = jnp.maximum(e_lo * e_lo, e_hi * e_hi)
     sq_min = jnp.where((e_lo <= 0) & (e_hi >= 0), 0.0, jnp.minimum(e_lo * e_lo, e_hi * e_hi))
     if not contrast:
-        bound = jnp.maximum(base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1),
-                            _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts))
+        bound = base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1)
+        if x.shape[-1] <= MAX_PROJECTED_DIM:
+            bound = jnp.maximum(bound, _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts))
         return jnp.where(feasible & reachable, bound, jnp.inf)
 
     near = jnp.clip(xs, lower, upper)
