@@ -143,6 +143,8 @@ def test_shipped_config_explain_section_is_the_embedded_default():
     ("view: theta\nfeasibility: circle\n", "circle' needs the xy view"),
     ("output_bounds: [2, -2]\n", "output_bounds: lower 2.0 exceeds upper"),
     ("alpha: -1\n", "alpha: expected a number >= 0"),
+    ("target_rounds: 16\n", "target_rounds moves counterfactuals to the target: set mode=target"),
+    ("mode: target\ntarget_rounds: -1\n", "target_rounds: expected an integer >= 0"),
 ])
 def test_pendulum_bad_config_gives_a_clear_error(tmp_path, text, message):
     cfg = tmp_path / "bad.yaml"
