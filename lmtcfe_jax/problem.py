@@ -113,8 +113,10 @@ def objective_of_error(dx: jax.Array, e: jax.Array, wts: Weights) -> jax.Array:
 def single_output_move(e0: jax.Array, c: jax.Array, d_lower: jax.Array, d_upper: jax.Array,
                        feature: jax.Array, gain: jax.Array) -> jax.Array:
     """Exact minimiser d of sum_j w_j |d_j| + gain (e0 + c.d)^2 over d_lower <= d <= d_upper
-    (gain >= 0), broadcasting over leading axes: e0 (...), c, d_lower, d_upper (..., m),
-    feature w (m,). Returns (..., m).
+    (gain >= 0), for many problems at once with the coordinates on axis -2 and the problems
+    on the other axes (XLA on CPU vectorises a long last axis far better than a short
+    coordinate axis): e0 (..., P), c, d_lower, d_upper (..., m, P), feature w (m, 1).
+    Returns (..., m, P).
 
     From d0 = clip(0, box), reaching a change t of c.d towards the target costs a
     piecewise-linear convex amount: coordinates are used in order of cost per unit of
@@ -123,19 +125,18 @@ def single_output_move(e0: jax.Array, c: jax.Array, d_lower: jax.Array, d_upper:
     coordinate's share follows from the room of the cheaper ones, no sort needed.
     """
     d0 = jnp.clip(0.0, d_lower, d_upper)
-    residual = e0 + jnp.sum(c * d0, axis=-1)
-    direction = -jnp.sign(residual)[..., None]                     # move c.d this way
-    towards = direction * jnp.sign(c)                              # each d_j's direction
+    residual = e0 + jnp.sum(c * d0, axis=-2)
+    towards = -jnp.sign(residual)[..., None, :] * jnp.sign(c)       # each d_j's direction
     room = jnp.where(towards > 0, d_upper - d0, d0 - d_lower) * jnp.abs(c)
     room = jnp.where(c != 0, room, 0.0)
     safe_c = jnp.where(c != 0, jnp.abs(c), 1.0)
     ratio = jnp.where(c != 0, feature / safe_c, jnp.inf)
-    index = jnp.arange(c.shape[-1])
-    before, after = ratio[..., None, :], ratio[..., :, None]
-    cheaper = (before < after) | ((before == after) & (index[None, :] < index[:, None]))
-    used_before = jnp.sum(jnp.where(cheaper, room[..., None, :], 0.0), axis=-1)
+    index = jnp.arange(c.shape[-2])
+    before, after = ratio[..., None, :, :], ratio[..., :, None, :]  # [j, k]: is k used before j
+    cheaper = (before < after) | ((before == after) & (index[None, :, None] < index[:, None, None]))
+    used_before = jnp.sum(jnp.where(cheaper, room[..., None, :, :], 0.0), axis=-2)
     slope = 2 * gain
-    stop = jnp.abs(residual)[..., None] - jnp.where(slope > 0, ratio / jnp.where(slope > 0, slope, 1.0), jnp.inf)
+    stop = jnp.abs(residual)[..., None, :] - jnp.where(slope > 0, ratio / jnp.where(slope > 0, slope, 1.0), jnp.inf)
     used = jnp.clip(stop - used_before, 0.0, room)
     return d0 + jnp.where(c != 0, towards * used / safe_c, 0.0)
 
@@ -162,51 +163,58 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     sum_j |C_ij| t_j <= M_i (a_i = |e_i| at the nearest point), so e_i^2 <= M_i (a_i +
     |C_i| t), a bound linear in t that is minimised coordinate by coordinate.
     """
-    xs = x[:, None, :]                                                     # (S, 1, m)
-    rs = r[:, None, :]                                                     # (S, 1, n)
+    # Computed with the leaves on the last axis (see single_output_move).
+    lower, upper = jnp.swapaxes(lower, -1, -2), jnp.swapaxes(upper, -1, -2)   # (S?, m, K)
+    coef, intercept = jnp.moveaxis(coef, -3, -1), jnp.swapaxes(intercept, -1, -2)  # (S?, n, m, K), (S?, n, K)
+    xs, rs = x[:, :, None], r[:, :, None]                                  # (S, m, 1), (S, n, 1)
+    w, v = wts.feature[:, None], wts.output[:, None]
+    out_lower, out_upper = cons.output_lower[:, None] - rs, cons.output_upper[:, None] - rs
     abs_coef = jnp.abs(coef)
-    gap = jnp.maximum(jnp.maximum(lower - xs, xs - upper), 0.0)            # (S, K, m)
-    moved = gap > wts.change_tol
-    base = jnp.sum(wts.feature * gap, axis=-1) + wts.sparsity * jnp.sum(moved, axis=-1)
+    gap = jnp.maximum(jnp.maximum(lower - xs, xs - upper), 0.0)            # (S, m, K)
+    moved = gap > wts.change_tol[:, None]
+    base = jnp.sum(w * gap, axis=-2) + wts.sparsity * jnp.sum(moved, axis=-2)
     mid, half = (lower + upper) / 2, (upper - lower) / 2
-    centre = jnp.sum(coef * mid[..., None, :], axis=-1) + intercept - rs    # (S, K, n)
-    radius = jnp.sum(abs_coef * half[..., None, :], axis=-1)
-    e_lo = jnp.maximum(centre - radius, cons.output_lower - rs)
-    e_hi = jnp.minimum(centre + radius, cons.output_upper - rs)
-    reachable = jnp.all(e_lo <= e_hi, axis=-1)
+    centre = jnp.sum(coef * mid[..., None, :, :], axis=-2) + intercept - rs  # (S, n, K)
+    radius = jnp.sum(abs_coef * half[..., None, :, :], axis=-2)
+    e_lo = jnp.maximum(centre - radius, out_lower)
+    e_hi = jnp.minimum(centre + radius, out_upper)
+    reachable = jnp.all(e_lo <= e_hi, axis=-2)
     sq_max = jnp.maximum(e_lo * e_lo, e_hi * e_hi)
     sq_min = jnp.where((e_lo <= 0) & (e_hi >= 0), 0.0, jnp.minimum(e_lo * e_lo, e_hi * e_hi))
     if not contrast:
-        bound = base + wts.quadratic * jnp.sum(wts.output * sq_min, axis=-1)
+        bound = base + wts.quadratic * jnp.sum(v * sq_min, axis=-2)
         if x.shape[-1] <= MAX_PROJECTED_DIM:
             bound = jnp.maximum(bound, _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts))
         return jnp.where(feasible & reachable, bound, jnp.inf)
 
     near = jnp.clip(xs, lower, upper)
-    a = jnp.abs(jnp.sum(coef * near[..., None, :], axis=-1) + intercept - rs)
+    a = jnp.abs(jnp.sum(coef * near[..., None, :, :], axis=-2) + intercept - rs)   # (S, n, K)
     room = jnp.where(near == xs, jnp.maximum(upper - xs, xs - lower), upper - lower)
     room = jnp.where(jnp.isfinite(room), room, 0.0)
-    peak = jnp.minimum(a + jnp.sum(abs_coef * room[..., None, :], axis=-1), jnp.sqrt(sq_max))
-    slope = wts.feature + wts.quadratic * jnp.sum((wts.output * peak)[..., None] * abs_coef, axis=-2)
-    bound = (base + wts.quadratic * jnp.sum(wts.output * peak * a, axis=-1)
-             + jnp.sum(jnp.minimum(0.0, slope * room + wts.sparsity * ~moved), axis=-1))
+    peak = jnp.minimum(a + jnp.sum(abs_coef * room[..., None, :, :], axis=-2), jnp.sqrt(sq_max))
+    slope = w + wts.quadratic * jnp.sum((v * peak)[..., :, None, :] * abs_coef, axis=-3)  # (S, m, K)
+    bound = (base + wts.quadratic * jnp.sum(v * peak * a, axis=-2)
+             + jnp.sum(jnp.minimum(0.0, slope * room + wts.sparsity * ~moved), axis=-2))
     return jnp.where(feasible & reachable, bound, jnp.inf)
 
 
 def _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts):
     """Target mode: the one-output bound along V^1/2 e at the box point nearest x (see
-    :func:`lower_bounds`), shrunk by a relative 1e-6 for the float32 rounding of its exact
-    minimum: (S, K)."""
-    d_lower, d_upper = lower - xs, upper - xs                              # (S, K, m)
-    root_v = jnp.sqrt(wts.output)
-    e0 = root_v * (jnp.sum(coef * xs[..., None, :], axis=-1) + intercept - rs)   # (S, K, n), V^1/2 e at x
-    scaled = root_v[:, None] * coef                                        # V^1/2 C
-    e_near = e0 + jnp.sum(scaled * jnp.clip(0.0, d_lower, d_upper)[..., None, :], axis=-1)
-    u = e_near / (jnp.linalg.norm(e_near, axis=-1, keepdims=True) + 1e-30) if e0.shape[-1] > 1 else 1.0
-    e_u = jnp.sum(u * e0, axis=-1)
-    c_u = jnp.sum(u[..., None] * scaled, axis=-2) if e0.shape[-1] > 1 else scaled[..., 0, :]
-    d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, wts.feature, wts.quadratic), d_lower, d_upper)
-    e = e_u + jnp.sum(c_u * d, axis=-1)
-    value = (jnp.sum(wts.feature * jnp.abs(d), axis=-1) + wts.quadratic * e * e
-             + wts.sparsity * jnp.sum(moved, axis=-1))                     # the L0 of reaching the box
+    :func:`lower_bounds`), in its layout (leaves last), shrunk by a relative 1e-6 for the
+    float32 rounding of its exact minimum: (S, K)."""
+    d_lower, d_upper = lower - xs, upper - xs                              # (S, m, K)
+    root_v = jnp.sqrt(wts.output)[:, None]
+    e0 = root_v * (jnp.sum(coef * xs[:, None], axis=-2) + intercept - rs)  # (S, n, K), V^1/2 e at x
+    scaled = root_v[:, :, None] * coef                                     # V^1/2 C: (S?, n, m, K)
+    e_near = e0 + jnp.sum(scaled * jnp.clip(0.0, d_lower, d_upper)[..., None, :, :], axis=-2)
+    if e0.shape[-2] > 1:
+        u = e_near / (jnp.linalg.norm(e_near, axis=-2, keepdims=True) + 1e-30)
+        e_u, c_u = jnp.sum(u * e0, axis=-2), jnp.sum(u[..., :, None, :] * scaled, axis=-3)
+    else:
+        e_u, c_u = e0[..., 0, :], jnp.broadcast_to(scaled[..., 0, :, :], d_lower.shape)
+    w = wts.feature[:, None]
+    d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, w, wts.quadratic), d_lower, d_upper)
+    e = e_u + jnp.sum(c_u * d, axis=-2)
+    value = (jnp.sum(w * jnp.abs(d), axis=-2) + wts.quadratic * e * e
+             + wts.sparsity * jnp.sum(moved, axis=-2))                     # the L0 of reaching the box
     return value * (1 - 1e-6)

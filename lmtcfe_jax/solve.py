@@ -152,8 +152,9 @@ def vertex_search(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
 def single_output_target(p: LeafProblem, wts: Weights) -> jax.Array:
     """Exact minimiser for target mode with one output, no output bounds, no L0: (m,)
     (see :func:`lmtcfe_jax.problem.single_output_move`)."""
-    move = single_output_move(p.e0[0], p.coef[0], p.lower - p.x, p.upper - p.x, wts.feature,
-                              wts.quadratic * wts.output[0])
+    column = lambda a: a[:, None]   # one problem: coordinates on axis -2
+    move = single_output_move(p.e0[:1], column(p.coef[0]), column(p.lower - p.x), column(p.upper - p.x),
+                              column(wts.feature), wts.quadratic * wts.output[0])[:, 0]
     return jnp.clip(p.x + move, p.lower, p.upper)
 
 
