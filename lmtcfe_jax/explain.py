@@ -6,7 +6,8 @@ Pipeline, each step a pure function over arrays::
            ─▶ per-leaf lower bounds, sorted ─▶ solve leaves in chunks until no
               remaining leaf can beat the k-th best (branch and bound, exact)
            ─▶ top-k distinct leaves by J ─▶ black-box verification
-           ─▶ (optional) black-box correction rounds ─▶ Explanation
+           ─▶ (optional) black-box correction rounds, then target rounds on the
+              states that miss the target ─▶ Explanation
 """
 
 from __future__ import annotations
@@ -118,7 +119,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
       target: (n,) or (B, n) target outputs Y (target mode only).
       black_box: jit-able function (B, m) -> (B, n): gives the reference output y and
         verifies every counterfactual.
-      num_explanations: k, the number of distinct leaves' solutions returned per state.
+      num_explanations: k, the number of distinct leaves' solutions returned per state
+        (with ``target_rounds``, points may move to a leaf another one holds).
       candidates: "all" (exact over the tree) or K, the number of leaves taken from
         ``ordering``.
       ordering: "tree" (the paper's tree distance) or "box" (weighted L1 to the box).
