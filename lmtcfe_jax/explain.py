@@ -350,7 +350,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     if target_rounds:
         # Only the states with no explanation meeting the target, gathered into small
         # chunks (a round is skipped in a chunk once all its targets are met).
-        met = _meets_target(y_cf_bb, target, cons, output_bounded, output_scale, target_tolerance)
+        met = _target_miss(y_cf_bb, target, cons, output_bounded, output_scale, target_tolerance) == 0
         missed = jnp.any(valid, axis=1) & ~jnp.any(valid & met, axis=1)
         x_cf, leaf, valid, y_cf_bb = _map_selected_chunks(
             functools.partial(correct, rounds=0, target_rounds=target_rounds),
@@ -368,7 +368,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
         j_bb = jnp.where(valid, objective_of_error(x_cf - x[:, None, :], y_cf_bb - r[:, None, :], wts), jnp.inf)
         gap = jnp.abs(y_cf_tree - y_cf_bb)
         if not contrast:
-            met = valid & _meets_target(y_cf_bb, target, cons, output_bounded, output_scale, target_tolerance)
+            met = valid & (_target_miss(y_cf_bb, target, cons, output_bounded, output_scale, target_tolerance) == 0)
     return Explanation(
         x_cf=x_cf, y_cf_tree=y_cf_tree, y_cf_black_box=y_cf_bb, fidelity_gap=gap,
         target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, objective_black_box=j_bb, valid=valid,
@@ -494,16 +494,16 @@ def _usable(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
     return ok
 
 
-def _meets_target(y, target, cons, output_bounded, output_scale, target_tolerance):
-    """Target mode: outputs y (B, k, n) inside the output bounds (to 1e-5 output scales)
-    when those are given, else within ``target_tolerance`` output scales of the target
-    (B, n): (B, k)."""
+def _target_miss(y, target, cons, output_bounded, output_scale, target_tolerance):
+    """Target mode: how far outputs y (B, k, n) miss, in output scales (0 where met): the
+    output bounds (with 1e-5 output scales of slack) when those are given, else
+    ``target_tolerance`` output scales around the target (B, n): (B, k)."""
     if output_bounded:
         slack = 1e-5 * output_scale
-        inside = (y >= cons.output_lower - slack) & (y <= cons.output_upper + slack)
+        outside = jnp.maximum(cons.output_lower - slack - y, y - cons.output_upper - slack)
     else:
-        inside = jnp.abs(y - target[:, None, :]) <= target_tolerance * output_scale
-    return jnp.all(inside, axis=-1)
+        outside = jnp.abs(y - target[:, None, :]) - target_tolerance * output_scale
+    return jnp.max(jnp.maximum(outside, 0.0) / output_scale, axis=-1)
 
 
 def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, target_rounds, by_target, cons,
@@ -527,14 +527,10 @@ def _correct_chunk(tree, x, r, x_cf, leaf, valid, y_bb, *, black_box, rounds, ta
     def black_box_objective(z, y, valid):
         return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
 
-    def miss(y):  # how far the target is missed, in output scales (0 where met)
+    def miss(y):  # in target mode r is the target
         if not by_target:
             return jnp.zeros(y.shape[:2])
-        if output_bounded:
-            outside = jnp.maximum(cons.output_lower - y, y - cons.output_upper)
-        else:
-            outside = jnp.abs(y - r[:, None, :]) - target_tolerance * output_scale
-        return jnp.max(jnp.maximum(outside, 0.0) / output_scale, axis=-1)
+        return _target_miss(y, r, cons, output_bounded, output_scale, target_tolerance)
 
     def linearised(sub, x_cf, y_bb, valid):  # the slots' problems with the black box's linearisation
         slots = x_cf.shape[1]
