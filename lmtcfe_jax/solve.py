@@ -410,7 +410,7 @@ def _cholesky(a: jax.Array) -> jax.Array:
     columns = []
     for j in range(m):
         v = a[:, j]
-        for k, col in enumerate(columns):
+        for col in columns:
             v = v - col * col[j]
         columns.append(jnp.where(rows >= j, v / jnp.sqrt(jnp.maximum(v[j], 1e-30)), 0.0))
     return jnp.stack(columns, axis=1)
