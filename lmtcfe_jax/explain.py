@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.ordering import box_distance, tree_order_key
-from lmtcfe_jax.problem import (CHANGE_TOLERANCE, Constraints, LeafProblem, Weights,
+from lmtcfe_jax.problem import (CHANGE_TOLERANCE, MAX_PROJECTED_DIM, Constraints, LeafProblem, Weights,
                                 feasible_box, leaf_problem, lower_bounds, objective,
                                 objective_of_error)
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, output_bounds_met, solve_leaf
@@ -202,7 +202,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             raise ValueError(f"target mode needs a target of shape ({n},) or ({B}, {n})")
         target = _as_float_array("target", target)
         if target.shape == (n,):
-            target = jnp.broadcast_to(target, (B, n))
+            target = _array_module(target).broadcast_to(target, (B, n))
         if target.shape != (B, n):
             raise ValueError(f"expected target of shape ({n},) or ({B}, {n}), got {target.shape}")
     elif target is not None:
@@ -229,7 +229,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         raise ValueError("contrast mode maximises the output change, so it needs finite input_bounds")
     output_bounded = output_bounds is not None
     out_lower, out_upper = _bounds("output_bounds", output_bounds, n,
-                                   jnp.full(n, -jnp.inf), jnp.full(n, jnp.inf))
+                                   np.full(n, -np.inf, np.float32), np.full(n, np.inf, np.float32))
     cons = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m))
     f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
     o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
@@ -248,7 +248,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         num_candidates=num_candidates, ordering=ordering, target_tolerance=float(target_tolerance),
         correction_rounds=int(correction_rounds), target_rounds=int(target_rounds), state_chunk=state_chunk, leaf_chunk=int(leaf_chunk), solver=solver)
     args = (tree, states, target, cons, f_scale, o_scale,
-            jnp.float32(-alpha if mode == "contrast" else beta), jnp.float32(sparsity))
+            np.float32(-alpha if mode == "contrast" else beta), np.float32(sparsity))
     devices = tuple(jax.local_devices() if devices is None else devices)
     if devices_default and jax.process_count() > 1 and _is_concrete(states):
         return _across_processes(args, static, devices)
@@ -426,6 +426,19 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
                                   output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
     solve = jax.vmap(solve_one, (0, None, 0))
     objectives = jax.vmap(objective, (0, 0, None))
+    if exact_bounds(contrast, r.shape[1], m, output_bounded, sparse, feasibility):
+        # Each bound is its leaf's optimum (shrunk by 1e-6): no search, solve the k best.
+        _, position = jax.lax.top_k(-bound, k)                            # (S, k)
+        owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
+        leaves = cand[owner, position]
+        sub = problem(tree, leaves, x[owner], r[owner], cons)
+        x_new = solve(sub, wts, curvature[leaves])
+        j = objectives(sub, x_new, wts)
+        ok = sub.feasible & jnp.isfinite(bound[owner, position]) & _usable(sub, x_new, x[owner], wts, contrast, None)
+        neg, top = jax.lax.top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
+        best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
+        return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
+                jnp.isfinite(jnp.min(bound, axis=1)))
     offsets = jnp.arange(depth)
     state_ids = jnp.arange(S)
     never = jnp.iinfo(jnp.int32).max
@@ -468,6 +481,14 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
     init = (bound, jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype), jnp.full((S, k), -1, jnp.int32))
     _, best_j, best_x, best_leaf = jax.lax.while_loop(cond, body, init)
     return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+
+def exact_bounds(contrast, n, m, output_bounded, sparse, feasibility) -> bool:
+    """Whether :func:`lower_bounds` gives each leaf's optimum itself (target mode, one
+    output, no L0, output bounds or feasibility projection): then one solve per
+    explanation, no branch and bound."""
+    return (not contrast and n == 1 and m <= MAX_PROJECTED_DIM and not output_bounded and not sparse
+            and feasibility is None)
 
 
 def _tightened(sub: LeafProblem, feasibility) -> LeafProblem:
@@ -674,19 +695,25 @@ def _as_float_array(name, a):
     arr = np.asarray(a)
     if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise TypeError(f"expected {name} to be a numeric array, got dtype {arr.dtype}")
-    return jnp.asarray(arr, jnp.float32)
+    return arr.astype(np.float32, copy=False)
+
+
+def _array_module(a):
+    """jax.numpy for traced arrays, NumPy for concrete ones: explain() prepares concrete
+    inputs on the host, where each small jax.numpy call would cost a dispatch."""
+    return jnp if isinstance(a, jax.core.Tracer) else np
 
 
 def _bounds(name, bounds, size, default_lower, default_upper):
     if bounds is None:
-        return jnp.asarray(default_lower, jnp.float32), jnp.asarray(default_upper, jnp.float32)
+        return default_lower, default_upper  # the tree's, float32
     if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
         raise ValueError(f"expected {name} as a pair (lower ({size},), upper ({size},))")
     lower, upper = (_as_float_array(name, b) for b in bounds)
     if lower.shape == ():
-        lower = jnp.full(size, lower)
+        lower = _array_module(lower).full(size, lower)
     if upper.shape == ():
-        upper = jnp.full(size, upper)
+        upper = _array_module(upper).full(size, upper)
     if lower.shape != (size,) or upper.shape != (size,):
         raise ValueError(f"expected {name} lower and upper of shape ({size},), got {lower.shape} and {upper.shape}")
     if _is_concrete(lower) and _is_concrete(upper):
@@ -709,14 +736,16 @@ def _scale(name, scale, size, default):
     return scale
 
 
-def _immutable_mask(immutable, m) -> jax.Array:
+def _immutable_mask(immutable, m) -> np.ndarray:
     if immutable is None:
-        return jnp.zeros(m, bool)
+        return np.zeros(m, bool)
     arr = np.asarray(immutable)
     if arr.dtype == bool:
         if arr.shape != (m,):
             raise ValueError(f"expected an immutable mask of shape ({m},), got {arr.shape}")
-        return jnp.asarray(arr)
+        return arr
     if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer) or np.any((arr < 0) | (arr >= m)):
         raise ValueError(f"expected immutable feature indices in 0..{m - 1} or a ({m},) bool mask, got {immutable!r}")
-    return jnp.zeros(m, bool).at[arr].set(True)
+    mask = np.zeros(m, bool)
+    mask[arr] = True
+    return mask
