@@ -131,10 +131,14 @@ def single_output_move(e0: jax.Array, c: jax.Array, d_lower: jax.Array, d_upper:
     room = jnp.where(c != 0, room, 0.0)
     safe_c = jnp.where(c != 0, jnp.abs(c), 1.0)
     ratio = jnp.where(c != 0, feature / safe_c, jnp.inf)
-    index = jnp.arange(c.shape[-2])
-    before, after = ratio[..., None, :, :], ratio[..., :, None, :]  # [j, k]: is k used before j
-    cheaper = (before < after) | ((before == after) & (index[None, :, None] < index[:, None, None]))
-    used_before = jnp.sum(jnp.where(cheaper, room[..., None, :, :], 0.0), axis=-2)
+    # The room of the coordinates used before each j, summed k by k (unrolled: elementwise
+    # work XLA fuses, where an (m, m) comparison tensor would be built and reduced).
+    index = jnp.arange(c.shape[-2])[:, None]
+    used_before = jnp.zeros_like(room)
+    for k in range(c.shape[-2]):
+        ratio_k = ratio[..., k:k + 1, :]
+        cheaper = (ratio_k < ratio) | ((ratio_k == ratio) & (k < index))   # k used before j
+        used_before = used_before + jnp.where(cheaper, room[..., k:k + 1, :], 0.0)
     slope = 2 * gain
     stop = jnp.abs(residual)[..., None, :] - jnp.where(slope > 0, ratio / jnp.where(slope > 0, slope, 1.0), jnp.inf)
     used = jnp.clip(stop - used_before, 0.0, room)
