@@ -224,13 +224,13 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
                if feasibility is not None else (lambda d: d))
 
     def grad(d, mu_lo, mu_hi):
-        e = p.e0 + p.coef @ d
+        e = p.e0 + _matvec(p.coef, d)
         g_e = 2 * wts.quadratic * wts.output * e
         if output_bounded:
             over = jnp.maximum(0.0, e - p.e_upper + mu_hi / rho)
             under = jnp.maximum(0.0, p.e_lower - e + mu_lo / rho)
             g_e = g_e + rho * wts.output * (over - under)
-        return p.coef.T @ g_e
+        return _matvec(p.coef.T, g_e)
 
     def fista_round(carry, _):
         d, mu_lo, mu_hi = carry
@@ -295,7 +295,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     pinned = at_zero | (d <= d_lower + eps) | (d >= d_upper - eps)
     d = jnp.where(at_zero, 0.0, jnp.where(d <= d_lower + eps, d_lower, jnp.where(d >= d_upper - eps, d_upper, d)))
     sign = jnp.sign(d)
-    e = p.e0 + p.coef @ d
+    e = p.e0 + _matvec(p.coef, d)
     if output_bounded:
         upper_active = finite_hi & (e >= p.e_upper - e_tol)
         lower_active = finite_lo & (e <= p.e_lower + e_tol) & ~upper_active
@@ -313,10 +313,10 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
             # arithmetic, far faster on CPU than a batched LAPACK LU of the whole KKT system).
             free = ~pinned
             exact = jnp.where(free[:, None] & free[None, :], hessian, 0.0) + jnp.diag(pinned.astype(hessian.dtype))
-            rhs = jnp.where(free, -w * sign - grad0 - hessian @ jnp.where(pinned, d, 0.0), d)
+            rhs = jnp.where(free, -w * sign - grad0 - _matvec(hessian, jnp.where(pinned, d, 0.0)), d)
             factor = _cholesky(exact + jnp.diag(ridge))
             solution = _cholesky_solve(factor, rhs)
-            solution = solution + _cholesky_solve(factor, rhs - exact @ solution)
+            solution = solution + _cholesky_solve(factor, rhs - _matvec(exact, solution))
             return solution, jnp.zeros(n, d.dtype)
         active = upper_active | lower_active
         bound = jnp.where(upper_active, jnp.where(finite_hi, p.e_upper, 0.0),
@@ -343,8 +343,8 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         high = jnp.where(sign < 0, jnp.minimum(d_upper, 0.0), d_upper)
         limit = jnp.where(step < 0, low, high)
         ratio = jnp.where(~pinned & (step != 0), (limit - d) / jnp.where(step != 0, step, 1.0), jnp.inf)
-        e_now = p.e0 + p.coef @ d
-        e_step = p.coef @ step
+        e_now = p.e0 + _matvec(p.coef, d)
+        e_step = _matvec(p.coef, step)
         out_limit = jnp.where(e_step > 0, p.e_upper, p.e_lower)
         inactive = ~(upper_active | lower_active)
         out_ratio = jnp.where(inactive & (e_step != 0) & jnp.isfinite(out_limit),
@@ -365,7 +365,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         lower_next = lower_active | (act_i & (e_step <= 0))
 
         # At a working-set optimum: release the constraint with the worst multiplier.
-        force = -(hessian @ d_next + grad0 + p.coef.T @ jnp.where(upper_active | lower_active, mu, 0.0))
+        force = -(_matvec(hessian, d_next) + grad0 + _matvec(p.coef.T, jnp.where(upper_active | lower_active, mu, 0.0)))
         at_zero = pinned & (d_next == 0) & (d_lower < 0) & (d_upper > 0)
         up_cost = jnp.where(d_next >= 0, w, -w)                          # d/dt of w|d| moving up
         down_cost = jnp.where(d_next <= 0, w, -w)
@@ -417,16 +417,24 @@ def _cholesky(a: jax.Array) -> jax.Array:
 
 
 def _cholesky_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """x with L L^T x = b, for the factor L of :func:`_cholesky` and b (m,)."""
+    """x with L L^T x = b, for the factor L of :func:`_cholesky` and b (m,); both
+    substitutions column by column in elementwise arithmetic."""
     m = b.shape[0]
     y, rest = [], b
-    for j in range(m):  # forward: L y = b, column-oriented
+    for j in range(m):  # forward: L y = b
         y.append(rest[j] / factor[j, j])
         rest = rest - factor[:, j] * y[j]
-    x = jnp.zeros_like(b)
-    for j in reversed(range(m)):  # backward: L^T x = y (x is zero beyond what is solved)
-        x = x.at[j].set((y[j] - factor[:, j] @ x) / factor[j, j])
-    return x
+    x, rest = [None] * m, jnp.stack(y)
+    for j in reversed(range(m)):  # backward: L^T x = y; column j of L^T is row j of L
+        x[j] = rest[j] / factor[j, j]
+        rest = rest - factor[j, :] * x[j]
+    return jnp.stack(x)
+
+
+def _matvec(a: jax.Array, v: jax.Array) -> jax.Array:
+    """a @ v for a small matrix, as elementwise multiply and sum (XLA on CPU runs tiny
+    batched dots far slower than the fused arithmetic)."""
+    return jnp.sum(a * v, axis=-1)
 
 
 def _snap(p: LeafProblem, wts: Weights, d: jax.Array) -> jax.Array:
