@@ -16,14 +16,15 @@ mode: each state's own action with one output shifted, as ``lmtcfe explain`` doe
 * ``wachter``: gradient counterfactuals on the policy network (:mod:`benchmarks.peers`);
 * ``dice``: DiCE, random sampling with a desired range (pendulum only: one output).
 
-Per method: seconds per state and states/s (compilation excluded and reported apart),
-validity (the black box within ``tolerance`` output scales of the target in every output,
-DiCE's desired range), proximity (mean L1 and L2 of Δx in feature scales), sparsity
-(features changed), feasibility (|x² + y² − 1| on the pendulum; the pose-consistency
-error on the docking vessel), the fidelity gap |tree − black box| at x' (output scales),
-J under the tree (LMT methods; float64, the same evaluator for all) and J with the black
-box's output (every method). Writes compare.json, compare.md and compare.png to
-benchmarks/results/ (or ``--out``) and prints one JSON line per method.
+Per method: seconds per state and states/s (compilation excluded and reported apart; for
+the library the median of 7 calls, the fastest alongside), validity (the black box
+within ``tolerance`` output scales of the target in every output, DiCE's desired range),
+proximity (mean L1 and L2 of Δx in feature scales), sparsity (features changed),
+feasibility (|x² + y² − 1| on the pendulum; the pose-consistency error on the docking
+vessel), the fidelity gap |tree − black box| at x' (output scales), J under the tree
+(LMT methods; float64, the same evaluator for all) and J with the black box's output
+(every method). Writes compare.json, compare.md and compare.png to benchmarks/results/
+(or ``--out``) and prints one JSON line per method.
 """
 
 from __future__ import annotations
@@ -111,8 +112,10 @@ def application(name: str, num_states: int, seed: int = 0) -> App:
 
 
 # ----------------------------------------------------------------------------- methods
-def run_library(app: App, beta: float, correction_rounds: int = 0, projection=None, repeats: int = 2,
+def run_library(app: App, beta: float, correction_rounds: int = 0, projection=None, repeats: int = 7,
                 target_rounds: int = 0):
+    """The library's counterfactuals and the median seconds of ``repeats`` timed calls
+    after a compiling one (the fastest is reported alongside)."""
     from lmtcfe_jax import explain
 
     def call():
@@ -124,13 +127,15 @@ def run_library(app: App, beta: float, correction_rounds: int = 0, projection=No
     start = time.perf_counter()
     jax.block_until_ready(call().objective)
     first = time.perf_counter() - start
-    seconds = np.inf
+    times = []
     for _ in range(repeats):
         start = time.perf_counter()
         result = call()
         jax.block_until_ready(result.objective)
-        seconds = min(seconds, time.perf_counter() - start)
-    return np.asarray(result.x_cf[:, 0], np.float64), seconds, {"first_call_s": round(first, 3)}
+        times.append(time.perf_counter() - start)
+    return (np.asarray(result.x_cf[:, 0], np.float64), float(np.median(times)),
+            {"first_call_s": round(first, 3), "timed_calls": repeats,
+             "fastest_states_per_s": round(len(app.states) / min(times), 1)})
 
 
 def run_paper(app: App, beta: float, leaves: int):
