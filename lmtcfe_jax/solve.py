@@ -290,7 +290,8 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     finite_lo, finite_hi = jnp.isfinite(p.e_lower), jnp.isfinite(p.e_upper)
 
     d = jnp.clip(x_start - p.x, d_lower, d_upper)
-    eps = 1e-6 * jnp.maximum(d_upper - d_lower, wts.change_tol)
+    span = d_upper - d_lower  # open sides (infinite or float32-max bounds) have no span
+    eps = 1e-6 * jnp.maximum(jnp.where(span < 1e30, span, 0.0), wts.change_tol)
     at_zero = (jnp.abs(d) <= eps) & (d_lower <= 0) & (d_upper >= 0)
     pinned = at_zero | (d <= d_lower + eps) | (d >= d_upper - eps)
     d = jnp.where(at_zero, 0.0, jnp.where(d <= d_lower + eps, d_lower, jnp.where(d >= d_upper - eps, d_upper, d)))

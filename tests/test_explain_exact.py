@@ -513,3 +513,23 @@ def test_lower_bounds_never_exceed_a_leafs_optimum(case):
     if mode == "target" and lam == 0 and not bounded and n == 1:
         # One output, no L0, no output bounds: the projection bound is the optimum itself.
         np.testing.assert_allclose(bound[finite], J[finite], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_target_mode_with_unbounded_inputs(n):
+    """Open input bounds leave leaf boxes infinite (and constant leaves have zero
+    coefficients): the bounds must not turn 0 * inf or inf - inf into NaN and call every
+    leaf infeasible. With the optimum inside the data box, the answer is the same as with
+    bounds far outside it."""
+    lm = explain_or_skip()
+    tree, _ = random_tree(40 + n, m=4, n=n, num_leaves=24, constant_fraction=0.25)
+    S = random_states(tree, 64, 7)
+    Y, _ = tree_prediction(tree, S)
+    T = (Y + 0.3 * np.asarray(tree.output_scale)).astype(np.float32)
+    lo, hi = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+    wide = (lo - 100 * (hi - lo), hi + 100 * (hi - lo))
+    open_ = (np.full(4, -np.inf), np.full(4, np.inf))
+    a = lm.explain(tree, S, mode="target", target=T, input_bounds=open_)
+    b = lm.explain(tree, S, mode="target", target=T, input_bounds=wide)
+    assert np.all(np.asarray(a.status) == lm.Status.OK)
+    np.testing.assert_allclose(np.asarray(a.objective), np.asarray(b.objective), rtol=1e-5, atol=1e-6)
