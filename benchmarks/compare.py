@@ -1,6 +1,6 @@
 """The library against the paper's method and its peers: the same states, one run.
 
-    python benchmarks/compare.py [--states 1000] [--apps pendulum,docking] [--beta 10]
+    python benchmarks/compare.py [--states 1000] [--apps pendulum,docking] [--beta 10] [--host-devices 2]
 
 For each application (the pendulum in the paper's features (cos θ, sin θ, θ̇), and the
 docking vessel's 8 observations), on the same on-policy states and targets (target
@@ -41,6 +41,11 @@ from typing import Callable
 
 if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.provenance import use_host_devices
+
+if __name__ == "__main__":
+    use_host_devices(sys.argv)
 
 import jax
 import numpy as np
@@ -307,6 +312,8 @@ def main(argv=None):
     parser.add_argument("--dice-states", type=int, default=None, help="states DiCE explains (default all)")
     parser.add_argument("--methods", default="lmtcfe,lmtcfe+correction,lmtcfe+target,lmtcfe+correction+projection,"
                                            "paper,wachter,dice")
+    parser.add_argument("--host-devices", type=int, default=1,
+                        help="expose the CPU as this many devices, which the library's batches are split across")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=RESULTS)
     args = parser.parse_args(argv)
@@ -345,14 +352,15 @@ def main(argv=None):
             print(json.dumps({"benchmark": "compare", "app": name, "library_vs_paper": c}), flush=True)
     meta = {"beta": args.beta, "correction_rounds": args.correction_rounds,
             "target_rounds": args.target_rounds, "paper_leaves": args.paper_leaves,
-            "seed": args.seed, "device": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
+            "seed": args.seed, "device": jax.devices()[0].device_kind, "devices": len(jax.local_devices()),
+            "cpu_count": os.cpu_count(),
             "machine": platform.machine(), "load_average": [round(v, 2) for v in os.getloadavg()]}
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "compare.json"), "w") as fh:
         json.dump({"meta": meta, "rows": rows, "library_vs_paper": comparisons}, fh, indent=1)
     header = (f"Target mode, β = {args.beta:g}, {args.states} on-policy states per application, "
-              f"`python benchmarks/compare.py` ({meta['cpu_count']} CPU cores, load average "
-              f"{meta['load_average'][0]}).")
+              f"`python benchmarks/compare.py` ({meta['cpu_count']} CPU cores, the library on "
+              f"{meta['devices']} device(s), load average {meta['load_average'][0]}).")
     with open(os.path.join(args.out, "compare.md"), "w") as fh:
         fh.write(markdown(rows, comparisons, header))
     plot(rows, os.path.join(args.out, "compare.png"))

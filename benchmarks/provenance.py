@@ -26,3 +26,12 @@ def library_info() -> dict:
 def load_average() -> list[float]:
     """The 1, 5 and 15 minute load averages."""
     return [round(v, 2) for v in os.getloadavg()]
+
+
+def use_host_devices(argv: list[str]) -> None:
+    """``--host-devices N`` in ``argv``: expose the CPU as N XLA devices (one per core to
+    use; ``explain`` splits a batch across them). XLA reads this once: call it before jax
+    is imported."""
+    if "--host-devices" in argv:
+        count = argv[argv.index("--host-devices") + 1]
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={count}"

@@ -16,10 +16,10 @@ import platform
 import sys
 import time
 
-if __name__ == "__main__" and "--host-devices" in sys.argv:
-    # XLA reads this once, before jax starts: one host device per core to use.
-    count = sys.argv[sys.argv.index("--host-devices") + 1]
-    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={count}"
+from provenance import use_host_devices
+
+if __name__ == "__main__":
+    use_host_devices(sys.argv)
 
 import jax
 import numpy as np
