@@ -198,8 +198,9 @@ def _run(app, config: dict, progress: _Progress) -> int:
         print(f"surrogate: {job.tree.num_leaves} leaves; {job.fidelity}")
     c = apps._common(config)
     kwargs = job.explain_kwargs
+    devices = len(jax.local_devices())
     print(f"explaining {len(job.states)} states ({kwargs['mode']} mode, "
-          f"candidates={kwargs['candidates']}) ...", flush=True)
+          f"candidates={kwargs['candidates']}) on {devices} {jax.default_backend()} device(s) ...", flush=True)
     progress.stage("compiling + first explain call")
     start = time.perf_counter()
     try:
@@ -217,7 +218,7 @@ def _run(app, config: dict, progress: _Progress) -> int:
     summary = summarise(result, elapsed, first_call, feature_names=job.feature_names,
                         feature_units=job.feature_units, output_names=job.output_names,
                         output_units=job.output_units)
-    summary = {"application": app.name, "mode": kwargs["mode"], **summary}
+    summary = {"application": app.name, "mode": kwargs["mode"], "devices": devices, **summary}
     if job.summary_extra is not None:
         summary.update(job.summary_extra(result))
     if job.fidelity is not None:
@@ -285,5 +286,16 @@ def _json_default(value):
     raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
 
 
+def console_main() -> int:
+    """The ``lmtcfe`` command: :func:`main` with the CPU exposed as one XLA device per core,
+    which ``explain`` splits its batches across (the docking job with target rounds: 1.6x
+    on 2 cores), unless ``XLA_FLAGS`` already sets the device count. XLA reads the flag
+    when jax first starts a backend, which importing this module does not do."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())
