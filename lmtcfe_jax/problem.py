@@ -177,14 +177,19 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     gap = jnp.maximum(jnp.maximum(lower - xs, xs - upper), 0.0)            # (S, m, K)
     moved = gap > wts.change_tol[:, None]
     base = jnp.sum(w * gap, axis=-2) + wts.sparsity * jnp.sum(moved, axis=-2)
-    # Where a side is open (unbounded inputs: +-inf, or the largest float32 that the
-    # boxes' one-step-above lower bounds give), e's range is open along a non-zero
-    # coefficient; no inf - inf or 0 * inf.
-    closed = upper - lower < 1e30
-    mid = jnp.where(closed, (lower + upper) / 2, jnp.clip(xs, lower, upper))
-    half = jnp.where(closed, (upper - lower) / 2, jnp.inf)
+    if contrast:  # explain requires finite input bounds there: every box is closed
+        mid, half = (lower + upper) / 2, (upper - lower) / 2
+        reach = abs_coef * half[..., None, :, :]
+    else:
+        # Where a side is open (unbounded inputs: +-inf, or the largest float32 that the
+        # boxes' one-step-above lower bounds give), e's range is open along a non-zero
+        # coefficient; no inf - inf or 0 * inf.
+        closed = upper - lower < 1e30
+        mid = jnp.where(closed, (lower + upper) / 2, jnp.clip(xs, lower, upper))
+        half = jnp.where(closed, (upper - lower) / 2, jnp.inf)
+        reach = jnp.where(coef != 0, abs_coef * half[..., None, :, :], 0.0)
     centre = jnp.sum(coef * mid[..., None, :, :], axis=-2) + intercept - rs  # (S, n, K)
-    radius = jnp.sum(jnp.where(coef != 0, abs_coef * half[..., None, :, :], 0.0), axis=-2)
+    radius = jnp.sum(reach, axis=-2)
     e_lo = jnp.maximum(centre - radius, out_lower)
     e_hi = jnp.minimum(centre + radius, out_upper)
     reachable = jnp.all(e_lo <= e_hi, axis=-2)
