@@ -158,8 +158,10 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         stays near cache size: 256 for the pendulum's tree, 32 for the docking vessel's).
       leaf_chunk: leaf slots per state in a branch-and-bound step (a step solves
         ``state_chunk * leaf_chunk`` leaves, dealt to the states with open leaves);
-        "auto": 1 where the bounds are exact (target mode, one output, no L0, no output
-        bounds: one solve usually ends a state's search), else 2.
+        "auto": 1 in target mode with one output, no L0 and no output bounds (the bounds
+        are exact or nearly so: one solve usually ends a state's search), else 2. Where
+        they are exact (also no projection, m <= 12) there is no search: the k best
+        leaves by bound are solved.
       solver: :class:`SolverOptions`.
       devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh);
         default all local devices, for batches of at least ``state_chunk`` states per
