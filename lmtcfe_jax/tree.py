@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from lmtcfe_jax.files import read_arrays
 
 FORMAT_VERSION = 1
 _FORMAT_NAME = "lmtcfe_jax.FlatTree"
@@ -345,13 +346,7 @@ class FlatTree:
 
 
 def _read(path) -> tuple[dict[str, Any], dict[str, Any]]:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            contents = {k: data[k] for k in data.files}
-    except FileNotFoundError:
-        raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as err:
-        raise FlatTreeFormatError(f"{path}: not a readable FlatTree file ({err})") from err
+    contents = read_arrays(path, FlatTreeFormatError, "FlatTree")
     if contents.get("format_name", np.array("")).item() != _FORMAT_NAME:
         raise FlatTreeFormatError(f"{path}: not a FlatTree file (no '{_FORMAT_NAME}' marker)")
     version = int(contents["format_version"]) if "format_version" in contents else -1

@@ -17,9 +17,7 @@ policy stays docked when docking does not end the episode).
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -27,7 +25,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -134,25 +131,15 @@ def evaluate(out: Path, cfg: dict) -> dict:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=str(ROOT / "configs" / "docking.yaml"))
-    p.add_argument("--out", default=str(policies.DATA_DIR / "docking"),
-                   help="directory for policy.npz, training.json, evaluation.json")
-    p.add_argument("--timesteps", type=int, default=None, help="override ppo.num_timesteps")
+    p = train.script_arguments("docking", __doc__)
     p.add_argument("--num-evals", type=int, default=None, help="override ppo.num_evals")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop at the first evaluation after this many minutes of training "
                         "(default max_train_minutes of the config) and keep those weights")
-    p.add_argument("--evaluate-only", action="store_true")
     args = p.parse_args(argv)
-    with open(args.config) as fh:
-        cfg = yaml.safe_load(fh)
-    if args.timesteps is not None:
-        cfg["ppo"]["num_timesteps"] = args.timesteps
+    cfg, out = train.script_config(args)
     if args.num_evals is not None:
         cfg["ppo"]["num_evals"] = args.num_evals
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if not args.evaluate_only:
         print(f"PPO on {cfg['env']}: {cfg['ppo']}", flush=True)
         settings = {"seed": cfg["seed"], "episode_length": cfg["episode_length"],
@@ -179,11 +166,7 @@ def main(argv=None) -> None:
             print(f"stopped at the {limit / 60:.0f}-minute cap after {steps:,d} env steps", flush=True)
         print(f"trained in {seconds:.1f} s", flush=True)
         settings["env_steps_trained"] = steps
-        train.export_policy(out / "policy.npz", params, cfg, extra={"training": settings})
-        with open(out / "training.json", "w") as fh:
-            json.dump({**settings, "train_seconds": round(seconds, 1), "history": history,
-                       "machine": f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
-                       "versions": {"jax": jax.__version__}}, fh, indent=1)
+        train.save_trained(out, params, cfg, settings, seconds, history)
     evaluate(out, cfg)
 
 

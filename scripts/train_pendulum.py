@@ -11,16 +11,13 @@ deterministic policy over 100 episodes in the JAX env, and a gymnasium cross-che
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -64,30 +61,15 @@ def evaluate(out: Path, cfg: dict) -> dict:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=str(ROOT / "configs" / "pendulum.yaml"))
-    p.add_argument("--out", default=str(policies.DATA_DIR / "pendulum"),
-                   help="directory for policy.npz, training.json, evaluation.json")
-    p.add_argument("--timesteps", type=int, default=None, help="override ppo.num_timesteps")
-    p.add_argument("--evaluate-only", action="store_true")
-    args = p.parse_args(argv)
-    with open(args.config) as fh:
-        cfg = yaml.safe_load(fh)
-    if args.timesteps is not None:
-        cfg["ppo"]["num_timesteps"] = args.timesteps
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    args = train.script_arguments("pendulum", __doc__).parse_args(argv)
+    cfg, out = train.script_config(args)
     if not args.evaluate_only:
         print(f"PPO on {cfg['env']}: {cfg['ppo']}", flush=True)
         _, params, _, seconds, history = train.train_ppo(cfg, progress=lambda s: print(s, flush=True))
         print(f"trained in {seconds:.1f} s", flush=True)
         settings = {"seed": cfg["seed"], "episode_length": cfg["episode_length"],
                     "network": cfg["network"], "ppo": cfg["ppo"]}
-        train.export_policy(out / "policy.npz", params, cfg, extra={"training": settings})
-        with open(out / "training.json", "w") as fh:
-            json.dump({**settings, "train_seconds": round(seconds, 1), "history": history,
-                       "machine": f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
-                       "versions": {"jax": jax.__version__}}, fh, indent=1)
+        train.save_trained(out, params, cfg, settings, seconds, history)
     evaluate(out, cfg)
 
 

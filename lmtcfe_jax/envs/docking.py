@@ -41,10 +41,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import yaml
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from flax import struct
 
 from lmtcfe_jax.envs import vessel as vs
+from lmtcfe_jax.envs.base import PureJaxEnv
 
 CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "docking.yaml"
 EPISODE_LENGTH = 400
@@ -149,8 +150,11 @@ def nearest_obstacle(corners, segments, eta):
     return dmin, point
 
 
-class DockingEnv(Env):
+class DockingEnv(PureJaxEnv):
     """Dock at the berth of the harbour (``harbour`` dict or config path; see module doc)."""
+
+    OBSERVATION_SIZE = 8
+    ACTION_SIZE = 5
 
     def __init__(self, harbour: dict[str, Any] | str | Path | None = None,
                  params: vs.VesselParams | None = None):
@@ -274,22 +278,6 @@ class DockingEnv(Env):
         metrics = {**state.metrics, "success": docked, "collision": collided}
         return state.replace(pipeline_state=new, obs=obs, reward=reward.astype(jnp.float32),
                              done=done.astype(jnp.float32), metrics=metrics)
-
-    @property
-    def observation_size(self) -> int:
-        return 8
-
-    @property
-    def action_size(self) -> int:
-        return 5
-
-    @property
-    def backend(self) -> str:
-        return "jax"
-
-    @property
-    def dt(self) -> float:
-        return self._dt
 
 
 def evaluate(env: DockingEnv, command_fn, key, episodes: int, episode_length: int | None = None):

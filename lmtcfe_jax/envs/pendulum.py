@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from flax import struct
+
+from lmtcfe_jax.envs.base import PureJaxEnv
 
 EPISODE_LENGTH = 200  # gymnasium's TimeLimit for Pendulum-v1
 
@@ -50,8 +52,11 @@ def observation(theta, theta_dot):
     return jnp.stack([jnp.cos(theta), jnp.sin(theta), theta_dot], axis=-1)
 
 
-class PendulumEnv(Env):
+class PendulumEnv(PureJaxEnv):
     """Pendulum-v1 (swing up and balance) with normalised actions in [−1, 1]."""
+
+    OBSERVATION_SIZE = 3
+    ACTION_SIZE = 1
 
     def __init__(self, g: float = 10.0, max_speed: float = 8.0, max_torque: float = 2.0,
                  dt: float = 0.05, m: float = 1.0, l: float = 1.0):  # noqa: E741
@@ -100,19 +105,3 @@ class PendulumEnv(Env):
         return State(pipeline_state=PendulumState(theta=theta, theta_dot=theta_dot),
                      obs=observation(theta, theta_dot), reward=jnp.zeros((), dtype),
                      done=jnp.zeros((), jnp.float32), metrics={}, info={})
-
-    @property
-    def observation_size(self) -> int:
-        return 3
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def backend(self) -> str:
-        return "jax"
-
-    @property
-    def dt(self) -> float:
-        return self._dt

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from typing import Any, Callable
 
 import jax
 import numpy as np
 
+from lmtcfe_jax.files import read_arrays
 from lmtcfe_jax.policies.networks import ACTIVATIONS, DeterministicPolicy
 
 FORMAT_NAME = "lmtcfe-policy"
@@ -54,13 +54,7 @@ def save_policy(path: str | os.PathLike, description: dict[str, Any], params: di
 
 def read_policy(path: str | os.PathLike) -> tuple[dict[str, Any], dict, tuple | None]:
     """(description, Flax params ``{"params": {...}}``, (mean, std) or None). Never runs code."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except FileNotFoundError:
-        raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as err:
-        raise PolicyFormatError(f"{path}: not a readable policy file ({err})") from err
+    arrays = read_arrays(path, PolicyFormatError, "policy")
     if "description_json" not in arrays:
         raise PolicyFormatError(f"{path}: not a policy file (no description_json)")
     try:

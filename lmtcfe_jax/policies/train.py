@@ -6,16 +6,23 @@ Nothing here runs at import time; brax's PPO is imported only when training.
 
 from __future__ import annotations
 
+import argparse
 import functools
+import json
+import platform
 import time
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import yaml
 
 from lmtcfe_jax import envs
 from lmtcfe_jax.policies import io
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
 def network_factory(network_cfg: dict[str, Any]):
@@ -186,3 +193,38 @@ def on_policy_sampler(policy: Callable, view, name: str = "pendulum",
         return np.asarray(view.from_observation(obs[pick]), np.float32)
 
     return sampler
+
+
+def script_arguments(name: str, description: str) -> argparse.ArgumentParser:
+    """The options the training scripts share: --config (configs/<name>.yaml), --out (the
+    shipped policy's folder), --timesteps, --evaluate-only."""
+    from lmtcfe_jax import policies
+
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=str(CONFIG_DIR / f"{name}.yaml"))
+    p.add_argument("--out", default=str(policies.DATA_DIR / name),
+                   help="directory for policy.npz, training.json, evaluation.json")
+    p.add_argument("--timesteps", type=int, default=None, help="override ppo.num_timesteps")
+    p.add_argument("--evaluate-only", action="store_true")
+    return p
+
+
+def script_config(args: argparse.Namespace) -> tuple[dict[str, Any], Path]:
+    """The config file with ``--timesteps`` applied, and the output folder (created)."""
+    with open(args.config) as fh:
+        cfg = yaml.safe_load(fh)
+    if args.timesteps is not None:
+        cfg["ppo"]["num_timesteps"] = args.timesteps
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    return cfg, out
+
+
+def save_trained(out: Path, params, cfg: dict[str, Any], settings: dict[str, Any], seconds: float,
+                 history: list) -> None:
+    """policy.npz (with the settings) and training.json (settings, time, history, machine)."""
+    export_policy(out / "policy.npz", params, cfg, extra={"training": settings})
+    with open(out / "training.json", "w") as fh:
+        json.dump({**settings, "train_seconds": round(seconds, 1), "history": history,
+                   "machine": f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
+                   "versions": {"jax": jax.__version__}}, fh, indent=1)
