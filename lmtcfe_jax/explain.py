@@ -236,7 +236,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
     o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
     if state_chunk == "auto":
-        state_chunk = int(np.clip(2 ** np.floor(np.log2(2 ** 20 / (L * max(m, 2) ** 2))), 32, 256))
+        state_chunk = auto_state_chunk(L, m)
     if leaf_chunk == "auto":
         leaf_chunk = 1 if (mode == "target" and n == 1 and sparsity == 0 and output_bounds is None) else 2
     for name, value in (("state_chunk", state_chunk), ("leaf_chunk", leaf_chunk)):
@@ -255,6 +255,12 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     if devices_default and jax.process_count() > 1 and _is_concrete(states):
         return _across_processes(args, static, devices)
     return _on_devices(args, static, devices, devices_default)
+
+
+def auto_state_chunk(num_leaves: int, num_features: int) -> int:
+    """``state_chunk="auto"``: states per chunk sized to the bounds' work (a power of two
+    in 32..256; 256 for the pendulum's tree, 32 for the docking vessel's)."""
+    return int(np.clip(2 ** np.floor(np.log2(2 ** 20 / (num_leaves * max(num_features, 2) ** 2))), 32, 256))
 
 
 def _on_devices(args, static, devices, devices_default):

@@ -67,3 +67,18 @@ def test_compare_runs_every_method_on_the_same_states(tmp_path):
         assert rows[app, "lmtcfe+target"]["validity"] >= rows[app, "lmtcfe+correction"]["validity"]
     assert (tmp_path / "compare.md").read_text().count("| lmtcfe |") == 2
     assert (tmp_path / "compare.png").stat().st_size > 0
+
+
+def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
+    """benchmarks/breakdown.py: with one output the bounds are exact, so one leaf per state
+    is open (the best); with five every state keeps at least its best leaf open."""
+    from benchmarks import breakdown
+
+    out = tmp_path / "breakdown.json"
+    breakdown.main(["--states", "64", "--repeats", "1", "--out", str(out)])
+    records = {r["application"]: r for r in json.loads(out.read_text())}
+    assert records["pendulum"]["leaves_open_mean"] == 1.0 and records["pendulum"]["leaves_open_max"] == 1
+    assert records["docking"]["leaves_open_mean"] >= 1.0
+    for r in records.values():
+        assert r["states"] == 64 and r["explain_ms"] > 0 and r["bounds_ms"] > 0
+        assert set(r["solve_us_per_lane"]) == {f"{k}_{n}" for k in ("whole", "first_order") for n in (64, 1024)}
