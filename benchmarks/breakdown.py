@@ -15,6 +15,8 @@ would flatter the parts):
 * ``solve_us_per_lane``: one leaf solve per lane, over the open (state, leaf) pairs, at
   64 lanes (a docking branch-and-bound step: 32 states x 2) and at 1,024, whole and
   without the active set (``first_order``);
+* with several outputs, ``leaves_open_after_refinement_mean``: the open leaves still open
+  after the branch and bound's refined bound (those it solves), and ``refine_us_per_lane_256``;
 * ``black_box_ms``: one call of the policy on the batch.
 
 Prints one JSON line per application and writes them to benchmarks/results/breakdown.json.
@@ -41,7 +43,7 @@ from benchmarks.compare import application
 from benchmarks.provenance import library_info, load_average
 from lmtcfe_jax import explain
 from lmtcfe_jax.explain import auto_state_chunk
-from lmtcfe_jax.problem import Constraints, Weights, feasible_box, leaf_problem, lower_bounds
+from lmtcfe_jax.problem import Constraints, Weights, feasible_box, leaf_problem, lower_bounds, refined_lower_bound
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, solve_leaf
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "breakdown.json")
@@ -118,6 +120,20 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
                 sub = jax.vmap(leaf_problem, (None, 0, 0, 0, None))(tree, l_idx, x[s_idx], r[s_idx], cons)
                 return jax.vmap(lambda p, c: solve_leaf(p, wts, c, opts, False, False, False))(sub, curvature[l_idx])
             solves[f"{label}_{lanes}"] = round(1e3 * median_ms(lambda: solve(tree, states, targets), repeats) / lanes, 2)
+    refined = {"refine_us_per_lane_256": None, "leaves_open_after_refinement_mean": None}
+    if n > 1:  # target mode with several outputs: open leaves' bounds are refined first
+        sweeps = SolverOptions().refine_sweeps
+
+        @jax.jit
+        def refine(tree, x, r, s_idx, l_idx):
+            sub = jax.vmap(leaf_problem, (None, 0, 0, 0, None))(tree, l_idx, x[s_idx], r[s_idx], cons)
+            return jax.vmap(refined_lower_bound, (0, None, None))(sub, wts, sweeps)
+        pick = np.arange(256) % len(pair_state)
+        lanes = (jnp.asarray(pair_state[pick]), jnp.asarray(pair_leaf[pick]))
+        refined["refine_us_per_lane_256"] = round(1e3 * median_ms(lambda: refine(tree, states, targets, *lanes), repeats) / 256, 2)
+        tighter = np.asarray(refine(tree, states, targets, jnp.asarray(pair_state), jnp.asarray(pair_leaf)))
+        still_open = tighter < np.asarray(best)[pair_state] * (1 + 1e-6) + 1e-12
+        refined["leaves_open_after_refinement_mean"] = round(float(still_open.sum() / usable), 2)
     record = {
         "benchmark": "breakdown", "application": name, "states": num_states, "beta": beta,
         "leaves": L, "features": m, "outputs": n, "state_chunk": chunk,
@@ -125,7 +141,7 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
         "host_ms": round(1e3 * float(np.median(host)), 3),
         "bounds_ms": round(bounds_ms, 2), "bounds_us_per_state": round(1e3 * bounds_ms / num_states, 2),
         "leaves_open_mean": round(float(open_count.mean()), 2), "leaves_open_max": int(open_count.max()),
-        "solve_us_per_lane": solves,
+        "solve_us_per_lane": solves, **refined,
         "black_box_ms": round(median_ms(lambda: app.black_box(states), repeats), 3),
         "load_average": load_average(), "library": library_info(),
         "device": jax.devices()[0].device_kind, "devices": jax.device_count(), "machine": platform.machine(),

@@ -24,7 +24,7 @@ import numpy as np
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (CHANGE_TOLERANCE, MAX_PROJECTED_DIM, Constraints, LeafProblem, Weights,
                                 feasible_box, leaf_problem, lower_bounds, objective,
-                                objective_of_error)
+                                objective_of_error, refined_lower_bound)
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, output_bounds_met, solve_leaf
 from lmtcfe_jax.tree import FlatTree
 
@@ -85,6 +85,9 @@ class Explanation:
 
 _MODES = ("contrast", "target")
 FEASIBILITY_TOLERANCE = 1e-4
+# Refined bounds: pairs refined per step, in solve slots (refining one costs about a sixth
+# of solving it).
+REFINE_SLOTS = 4
 TARGET_CHUNK = 32  # states per chunk of the target rounds
 TRUST_RADIUS = 0.1  # target_rounds: the first trust region, feature scales each way
 _ORDERINGS = ("tree", "box")
@@ -408,7 +411,10 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
     open while unsolved with a lower bound on J below the state's k-th best J. Each step
     solves S * ``leaf_chunk`` open (state, leaf) pairs, each state's in order of bound,
     dealt round-robin over the states with open leaves (up to 4 * ``leaf_chunk`` each), so
-    a state with many open leaves takes the slots others no longer need. The result equals
+    a state with many open leaves takes the slots others no longer need. In target mode with
+    several outputs (:func:`refined_bounds`) an open leaf's bound is first refined (dealt
+    the same way, REFINE_SLOTS times as many per step), and only leaves still open after it
+    are solved: docking, 7.3 leaves solved per state before, 3.0 after. The result equals
     solving every candidate. x: (S, m), r: (S, n), state_leaf, j_self: (S,).
     Returns x_cf (S, k, m), leaf (S, k), J (S, k), any leaf feasible (S,)."""
     S, m = x.shape
@@ -447,26 +453,28 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
         best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
         return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
                 jnp.isfinite(jnp.min(bound, axis=1)))
-    offsets = jnp.arange(depth)
     state_ids = jnp.arange(S)
     never = jnp.iinfo(jnp.int32).max
 
     def threshold(best_j):
         return jnp.minimum(best_j[:, k - 1], ceiling)
 
-    def cond(carry):
-        return jnp.any(jnp.min(carry[0], axis=1) < threshold(carry[1]))
-
-    def body(carry):
-        remaining, best_j, best_x, best_leaf = carry
-        neg_bound, nearest = jax.lax.top_k(-remaining, depth)             # (S, depth), by bound
+    def deal(eligible, best_j, count, per_state):
+        """Up to ``count`` open pairs among ``eligible`` (S, K) bounds (+inf: not eligible),
+        each state's in order of bound, dealt round-robin: every state's first open leaf,
+        then every state's second, ... (at most ``per_state`` each). The (owner, position)
+        pairs are distinct, picked or not. Returns picked, owner, offset (its rank among the
+        state's), position (its column in cand)."""
+        neg_bound, nearest = jax.lax.top_k(-eligible, per_state)          # (S, per_state), by bound
         open_count = jnp.sum(-neg_bound < threshold(best_j)[:, None], axis=1)
-        # Round-robin: every state's first open leaf, then every state's second, ...
+        offsets = jnp.arange(per_state)
         key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None], never)
-        neg_key, flat = jax.lax.top_k(-key.reshape(-1), slots)
-        picked = neg_key > -never
-        owner, offset = flat // depth, flat % depth
-        position = nearest[owner, offset]
+        neg_key, flat = jax.lax.top_k(-key.reshape(-1), count)
+        owner, offset = flat // per_state, flat % per_state
+        return neg_key > -never, owner, offset, nearest[owner, offset]
+
+    def solve_step(remaining, best_j, best_x, best_leaf, eligible):
+        picked, owner, offset, position = deal(eligible, best_j, slots, depth)
         leaves = cand[owner, position]
         sub = _tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])
@@ -482,13 +490,56 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
         neg, top = jax.lax.top_k(-jnp.concatenate([best_j, new_j], axis=1), k)
         best_x = jnp.take_along_axis(jnp.concatenate([best_x, new_x], axis=1), top[..., None], axis=1)
         best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, new_leaf], axis=1), top, axis=1)
-        # (owner, position) pairs are distinct, picked or not: unpicked ones keep their bound.
+        # Unpicked pairs keep their bound.
         remaining = remaining.at[owner, position].set(jnp.where(picked, jnp.inf, remaining[owner, position]))
         return remaining, -neg, best_x, best_leaf
 
+    def is_open(bounds, best_j):
+        return jnp.any(bounds < threshold(best_j)[:, None])
+
     init = (bound, jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype), jnp.full((S, k), -1, jnp.int32))
-    _, best_j, best_x, best_leaf = jax.lax.while_loop(cond, body, init)
+    if not refined_bounds(solver, contrast, r.shape[1], m, output_bounded, sparse, feasibility):
+        _, best_j, best_x, best_leaf = jax.lax.while_loop(
+            lambda carry: is_open(carry[0], carry[1]), lambda carry: solve_step(*carry, carry[0]), init)
+        return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+    # An open leaf gets the refined bound before it may be solved: each step refines up to
+    # REFINE_SLOTS times the solve slots of the open leaves not yet refined, then solves the
+    # open refined ones.
+    refine_bound = jax.vmap(refined_lower_bound, (0, None, None))
+
+    refine_depth = min(K, REFINE_SLOTS * depth)
+
+    def refine_step(remaining, unrefined, best_j):
+        picked, owner, _, position = deal(jnp.where(unrefined, remaining, jnp.inf), best_j,
+                                          min(REFINE_SLOTS * slots, S * refine_depth), refine_depth)
+        sub = problem(tree, cand[owner, position], x[owner], r[owner], cons)
+        old = remaining[owner, position]
+        tighter = jnp.where(picked, jnp.maximum(old, refine_bound(sub, wts, solver.refine_sweeps)), old)
+        return (remaining.at[owner, position].set(tighter),
+                unrefined.at[owner, position].set(unrefined[owner, position] & ~picked))
+
+    def body(carry):
+        remaining, unrefined, best_j, best_x, best_leaf = carry
+        remaining, unrefined = jax.lax.cond(is_open(jnp.where(unrefined, remaining, jnp.inf), best_j),
+                                            refine_step, lambda a, b, _: (a, b), remaining, unrefined, best_j)
+        ready = jnp.where(unrefined, jnp.inf, remaining)
+        remaining, best_j, best_x, best_leaf = jax.lax.cond(
+            is_open(ready, best_j), solve_step, lambda *a: a[:4], remaining, best_j, best_x, best_leaf, ready)
+        return remaining, unrefined, best_j, best_x, best_leaf
+
+    _, _, best_j, best_x, best_leaf = jax.lax.while_loop(
+        lambda carry: is_open(carry[0], carry[2]), body, (init[0], jnp.ones_like(feasible)) + init[1:])
     return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+
+def refined_bounds(solver, contrast, n, m, output_bounded, sparse, feasibility) -> bool:
+    """Whether the branch and bound refines open leaves' bounds with
+    :func:`lmtcfe_jax.problem.refined_lower_bound` before solving them: target mode with
+    several outputs, no output bounds, L0 or feasibility projection, m up to the projection
+    bound's limit."""
+    return (solver.refine_sweeps > 0 and not contrast and n > 1 and m <= MAX_PROJECTED_DIM
+            and not output_bounded and not sparse and feasibility is None)
 
 
 def exact_bounds(contrast, n, m, output_bounded, sparse, feasibility) -> bool:

@@ -42,6 +42,9 @@ class SolverOptions(NamedTuple):
     active_set_iterations: int = 16  # exact active-set steps after proximal gradient (target)
     max_subset_dim: int = 4        # target mode with L0: enumerate supports up to this m
     projected_iterations: int = 20  # steps with a feasibility projection (200 gave the same J)
+    # Target mode with several outputs: coordinate-descent sweeps of the refined bound that
+    # open leaves get before they are solved (0: none; see problem.refined_lower_bound).
+    refine_sweeps: int = 8
 
 
 def _vertex_choices(p: LeafProblem, wts: Weights):

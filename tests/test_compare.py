@@ -78,7 +78,9 @@ def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
     breakdown.main(["--states", "64", "--repeats", "1", "--out", str(out)])
     records = {r["application"]: r for r in json.loads(out.read_text())}
     assert records["pendulum"]["leaves_open_mean"] == 1.0 and records["pendulum"]["leaves_open_max"] == 1
-    assert records["docking"]["leaves_open_mean"] >= 1.0
+    docking = records["docking"]
+    assert 1.0 <= docking["leaves_open_after_refinement_mean"] <= docking["leaves_open_mean"]
+    assert records["pendulum"]["leaves_open_after_refinement_mean"] is None   # one output: exact already
     for r in records.values():
         assert r["states"] == 64 and r["explain_ms"] > 0 and r["bounds_ms"] > 0
         assert set(r["solve_us_per_lane"]) == {f"{k}_{n}" for k in ("whole", "first_order") for n in (64, 1024)}

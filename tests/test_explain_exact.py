@@ -515,6 +515,34 @@ def test_lower_bounds_never_exceed_a_leafs_optimum(case):
         np.testing.assert_allclose(bound[finite], J[finite], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("case", [c for c in REF_CASES if c[3] == "target" and c[4] == 0 and not c[6] and c[2] > 1],
+                         ids=lambda c: "-".join(map(str, c)))
+@pytest.mark.parametrize("sweeps", [0, 1, 8])
+def test_refined_bounds_never_exceed_a_leafs_optimum(case, sweeps):
+    """The branch and bound's refined bound (the one-output bound along the residual after
+    coordinate descent) stays below the reference optimum of every leaf, whatever the
+    number of sweeps, and with many sweeps it is close to it."""
+    from lmtcfe_jax.problem import Constraints, Weights, leaf_problem, refined_lower_bound
+
+    seed, m, n, mode, lam, imm, bounded = case
+    prob, S, Rr, _ = _reference_problem(seed, m, n, mode, lam, imm, bounded)
+    J, _ = R.leaf_optima(prob, S, Rr)
+    tree, _ = random_tree(100 + seed, m=m, n=n, num_leaves=10)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    cons = Constraints(f32(tree.data_lower), f32(tree.data_upper), f32(prob.out_lo), f32(prob.out_hi),
+                       jnp.asarray(prob.immutable))
+    wts = Weights(f32(prob.w), f32(prob.v), f32(prob.change_tol), jnp.float32(prob.beta), jnp.float32(0.0))
+    leaves = jnp.arange(tree.num_leaves)
+    per_leaf = jax.vmap(lambda l, xi, ri: refined_lower_bound(leaf_problem(tree, l, xi, ri, cons), wts, sweeps),
+                        (0, None, None))
+    bound = np.asarray(jax.vmap(per_leaf, (None, 0, 0))(leaves, f32(S), f32(Rr)), np.float64)
+    finite = np.isfinite(J)
+    assert finite.any()
+    assert np.all(bound[finite] <= J[finite] + 1e-5 * (1 + np.abs(J[finite]))), np.max(bound[finite] - J[finite])
+    if sweeps == 8:
+        assert np.median(bound[finite] / np.maximum(J[finite], 1e-12)) > 0.9
+
+
 @pytest.mark.parametrize("n", [1, 3])
 def test_target_mode_with_unbounded_inputs(n):
     """Open input bounds leave leaf boxes infinite (and constant leaves have zero
@@ -533,3 +561,18 @@ def test_target_mode_with_unbounded_inputs(n):
     b = lm.explain(tree, S, mode="target", target=T, input_bounds=wide)
     assert np.all(np.asarray(a.status) == lm.Status.OK)
     np.testing.assert_allclose(np.asarray(a.objective), np.asarray(b.objective), rtol=1e-5, atol=1e-6)
+
+
+def test_refined_bounds_leave_the_branch_and_bound_exact():
+    """Target mode with several outputs refines open leaves' bounds before solving them:
+    the same optima as without refinement (k = 2) on an 8-input, 5-output tree."""
+    from lmtcfe_jax import SolverOptions, explain
+
+    tree, _ = random_tree(7, m=8, n=5, num_leaves=48)
+    states = random_states(tree, 96, 3)
+    target = np.asarray(tree.predict(states)) + np.random.default_rng(3).normal(size=(96, 5)).astype(np.float32)
+    kw = dict(mode="target", target=target, beta=4.0, num_explanations=2)
+    refined = explain(tree, states, **kw)
+    plain = explain(tree, states, **kw, solver=SolverOptions(refine_sweeps=0))
+    assert np.isfinite(np.asarray(plain.objective)).all()
+    np.testing.assert_allclose(np.asarray(refined.objective), np.asarray(plain.objective), rtol=1e-5, atol=1e-6)
