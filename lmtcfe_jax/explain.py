@@ -412,9 +412,10 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
     solves S * ``leaf_chunk`` open (state, leaf) pairs, each state's in order of bound,
     dealt round-robin over the states with open leaves (up to 4 * ``leaf_chunk`` each), so
     a state with many open leaves takes the slots others no longer need. In target mode with
-    several outputs (:func:`refined_bounds`) an open leaf's bound is first refined (dealt
-    the same way, REFINE_SLOTS times as many per step), and only leaves still open after it
-    are solved: docking, 7.3 leaves solved per state before, 3.0 after. The result equals
+    several outputs (:func:`refined_bounds`) a state's leaves beyond its ``leaf_chunk``
+    lowest bounds are solved only once their bound is refined (dealt the same way,
+    REFINE_SLOTS times as many per step) and still open: docking, 7.3 leaves solved per
+    state before, 3.0 after. The result equals
     solving every candidate. x: (S, m), r: (S, n), state_leaf, j_self: (S,).
     Returns x_cf (S, k, m), leaf (S, k), J (S, k), any leaf feasible (S,)."""
     S, m = x.shape
@@ -503,11 +504,10 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
             lambda carry: is_open(carry[0], carry[1]), lambda carry: solve_step(*carry, carry[0]), init)
         return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
 
-    # An open leaf gets the refined bound before it may be solved: each step refines up to
-    # REFINE_SLOTS times the solve slots of the open leaves not yet refined, then solves the
-    # open refined ones.
+    # Each step solves open leaves whose bound is refined (to begin with, each state's
+    # leaf_chunk lowest bounds: those are solved first whatever their refined bound), then
+    # refines up to REFINE_SLOTS times the solve slots of the open leaves not yet refined.
     refine_bound = jax.vmap(refined_lower_bound, (0, None, None))
-
     refine_depth = min(K, REFINE_SLOTS * depth)
 
     def refine_step(remaining, unrefined, best_j):
@@ -521,15 +521,17 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
 
     def body(carry):
         remaining, unrefined, best_j, best_x, best_leaf = carry
-        remaining, unrefined = jax.lax.cond(is_open(jnp.where(unrefined, remaining, jnp.inf), best_j),
-                                            refine_step, lambda a, b, _: (a, b), remaining, unrefined, best_j)
         ready = jnp.where(unrefined, jnp.inf, remaining)
         remaining, best_j, best_x, best_leaf = jax.lax.cond(
             is_open(ready, best_j), solve_step, lambda *a: a[:4], remaining, best_j, best_x, best_leaf, ready)
+        remaining, unrefined = jax.lax.cond(is_open(jnp.where(unrefined, remaining, jnp.inf), best_j),
+                                            refine_step, lambda a, b, _: (a, b), remaining, unrefined, best_j)
         return remaining, unrefined, best_j, best_x, best_leaf
 
+    _, first = jax.lax.top_k(-bound, min(leaf_chunk, K))
+    unrefined = jnp.ones_like(feasible).at[state_ids[:, None], first].set(False)
     _, _, best_j, best_x, best_leaf = jax.lax.while_loop(
-        lambda carry: is_open(carry[0], carry[2]), body, (init[0], jnp.ones_like(feasible)) + init[1:])
+        lambda carry: is_open(carry[0], carry[2]), body, (init[0], unrefined) + init[1:])
     return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
 
 
