@@ -486,11 +486,10 @@ def test_unrolled_cholesky_solves_spd_systems(m):
                                np.linalg.solve(spd.astype(np.float64), b), rtol=1e-3, atol=1e-4)
 
 
-@pytest.mark.parametrize("case", REF_CASES, ids=lambda c: "-".join(map(str, c)))
-def test_lower_bounds_never_exceed_a_leafs_optimum(case):
-    """The branch and bound's per-leaf bounds (the one-output projections in target mode)
-    are below the reference optimum of every leaf, so no leaf that could win is skipped."""
-    from lmtcfe_jax.problem import Constraints, Weights, feasible_box, lower_bounds
+def _bound_case(case):
+    """A reference case's leaf optima J (states, leaves) and, in float32, its tree, states,
+    references, constraints and weights, for checking bounds leaf by leaf."""
+    from lmtcfe_jax.problem import Constraints, Weights
 
     seed, m, n, mode, lam, imm, bounded = case
     prob, S, Rr, _ = _reference_problem(seed, m, n, mode, lam, imm, bounded)
@@ -501,7 +500,17 @@ def test_lower_bounds_never_exceed_a_leafs_optimum(case):
                        jnp.asarray(prob.immutable))
     quadratic = -prob.alpha if mode == "contrast" else prob.beta
     wts = Weights(f32(prob.w), f32(prob.v), f32(prob.change_tol), jnp.float32(quadratic), jnp.float32(lam))
-    x, r = f32(S), f32(Rr)
+    return J, tree, f32(S), f32(Rr), cons, wts
+
+
+@pytest.mark.parametrize("case", REF_CASES, ids=lambda c: "-".join(map(str, c)))
+def test_lower_bounds_never_exceed_a_leafs_optimum(case):
+    """The branch and bound's per-leaf bounds (the one-output projections in target mode)
+    are below the reference optimum of every leaf, so no leaf that could win is skipped."""
+    from lmtcfe_jax.problem import feasible_box, lower_bounds
+
+    seed, m, n, mode, lam, imm, bounded = case
+    J, tree, x, r, cons, wts = _bound_case(case)
     boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, None, 0, None))
     lower, upper, ok = boxes(tree, jnp.arange(tree.num_leaves), x, cons)
     bound = np.asarray(lower_bounds(x, r, lower, upper, tree.coef, tree.intercept, ok, cons, wts,
@@ -522,20 +531,12 @@ def test_refined_bounds_never_exceed_a_leafs_optimum(case, sweeps):
     """The branch and bound's refined bound (the one-output bound along the residual after
     coordinate descent) stays below the reference optimum of every leaf, whatever the
     number of sweeps, and with many sweeps it is close to it."""
-    from lmtcfe_jax.problem import Constraints, Weights, leaf_problem, refined_lower_bound
+    from lmtcfe_jax.problem import leaf_problem, refined_lower_bound
 
-    seed, m, n, mode, lam, imm, bounded = case
-    prob, S, Rr, _ = _reference_problem(seed, m, n, mode, lam, imm, bounded)
-    J, _ = R.leaf_optima(prob, S, Rr)
-    tree, _ = random_tree(100 + seed, m=m, n=n, num_leaves=10)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    cons = Constraints(f32(tree.data_lower), f32(tree.data_upper), f32(prob.out_lo), f32(prob.out_hi),
-                       jnp.asarray(prob.immutable))
-    wts = Weights(f32(prob.w), f32(prob.v), f32(prob.change_tol), jnp.float32(prob.beta), jnp.float32(0.0))
-    leaves = jnp.arange(tree.num_leaves)
+    J, tree, x, r, cons, wts = _bound_case(case)
     per_leaf = jax.vmap(lambda l, xi, ri: refined_lower_bound(leaf_problem(tree, l, xi, ri, cons), wts, sweeps),
                         (0, None, None))
-    bound = np.asarray(jax.vmap(per_leaf, (None, 0, 0))(leaves, f32(S), f32(Rr)), np.float64)
+    bound = np.asarray(jax.vmap(per_leaf, (None, 0, 0))(jnp.arange(tree.num_leaves), x, r), np.float64)
     finite = np.isfinite(J)
     assert finite.any()
     assert np.all(bound[finite] <= J[finite] + 1e-5 * (1 + np.abs(J[finite]))), np.max(bound[finite] - J[finite])
