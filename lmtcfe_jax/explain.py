@@ -510,9 +510,8 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
     refine_bound = jax.vmap(refined_lower_bound, (0, None, None))
     refine_depth = min(K, REFINE_SLOTS * depth)
 
-    def refine_step(remaining, unrefined, best_j):
-        picked, owner, _, position = deal(jnp.where(unrefined, remaining, jnp.inf), best_j,
-                                          min(REFINE_SLOTS * slots, S * refine_depth), refine_depth)
+    def refine_step(remaining, unrefined, best_j, waiting):
+        picked, owner, _, position = deal(waiting, best_j, min(REFINE_SLOTS * slots, S * refine_depth), refine_depth)
         sub = problem(tree, cand[owner, position], x[owner], r[owner], cons)
         old = remaining[owner, position]
         tighter = jnp.where(picked, jnp.maximum(old, refine_bound(sub, wts, solver.refine_sweeps)), old)
@@ -524,8 +523,9 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
         ready = jnp.where(unrefined, jnp.inf, remaining)
         remaining, best_j, best_x, best_leaf = jax.lax.cond(
             is_open(ready, best_j), solve_step, lambda *a: a[:4], remaining, best_j, best_x, best_leaf, ready)
-        remaining, unrefined = jax.lax.cond(is_open(jnp.where(unrefined, remaining, jnp.inf), best_j),
-                                            refine_step, lambda a, b, _: (a, b), remaining, unrefined, best_j)
+        waiting = jnp.where(unrefined, remaining, jnp.inf)
+        remaining, unrefined = jax.lax.cond(is_open(waiting, best_j), refine_step, lambda a, b, *_: (a, b),
+                                            remaining, unrefined, best_j, waiting)
         return remaining, unrefined, best_j, best_x, best_leaf
 
     _, first = jax.lax.top_k(-bound, min(leaf_chunk, K))

@@ -226,12 +226,17 @@ def _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts):
         e_u, c_u = jnp.sum(u * e0, axis=-2), jnp.sum(u[..., :, None, :] * scaled, axis=-3)
     else:
         e_u, c_u = e0[..., 0, :], jnp.broadcast_to(scaled[..., 0, :, :], d_lower.shape)
+    moved_l0 = wts.sparsity * jnp.sum(moved, axis=-2)                      # the L0 of reaching the box
+    return (_one_output_minimum(e_u, c_u, d_lower, d_upper, wts) + moved_l0) * (1 - 1e-6)
+
+
+def _one_output_minimum(e_u, c_u, d_lower, d_upper, wts):
+    """min over the box of sum_j w_j |d_j| + q (e_u + c_u.d)^2, exactly, in the layout of
+    :func:`single_output_move`: e_u (..., P), c_u, d_lower, d_upper (..., m, P) -> (..., P)."""
     w = wts.feature[:, None]
     d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, w, wts.quadratic), d_lower, d_upper)
     e = e_u + jnp.sum(c_u * d, axis=-2)
-    value = (jnp.sum(w * jnp.abs(d), axis=-2) + wts.quadratic * e * e
-             + wts.sparsity * jnp.sum(moved, axis=-2))                     # the L0 of reaching the box
-    return value * (1 - 1e-6)
+    return jnp.sum(w * jnp.abs(d), axis=-2) + wts.quadratic * e * e
 
 
 def refined_lower_bound(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
@@ -266,8 +271,5 @@ def refined_lower_bound(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
     _, e = jax.lax.fori_loop(0, sweeps, sweep, (d, e0 + scaled @ d))
     u = e / (jnp.linalg.norm(e) + 1e-30)
     column = lambda a: a[:, None]   # one problem: coordinates on axis -2
-    e_u, c_u = jnp.sum(u * e0), u @ scaled
-    move = jnp.clip(single_output_move(e_u[None], column(c_u), column(d_lower), column(d_upper),
-                                       column(wts.feature), wts.quadratic)[:, 0], d_lower, d_upper)
-    e_move = e_u + jnp.sum(c_u * move)
-    return (jnp.sum(wts.feature * jnp.abs(move)) + wts.quadratic * e_move * e_move) * (1 - 1e-6)
+    value = _one_output_minimum(jnp.sum(u * e0)[None], column(u @ scaled), column(d_lower), column(d_upper), wts)
+    return value[0] * (1 - 1e-6)
