@@ -443,7 +443,7 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
     objectives = jax.vmap(objective, (0, 0, None))
     if exact_bounds(contrast, r.shape[1], m, output_bounded, sparse, feasibility):
         # Each bound is its leaf's optimum (shrunk by 1e-6): no search, solve the k best.
-        _, position = jax.lax.top_k(-bound, k)                            # (S, k)
+        position = _lowest(bound) if k == 1 else jax.lax.top_k(-bound, k)[1]   # (S, k)
         owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
         leaves = cand[owner, position]
         sub = problem(tree, leaves, x[owner], r[owner], cons)
@@ -533,6 +533,15 @@ def _solve_chunk(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, num_ex
     _, _, best_j, best_x, best_leaf = jax.lax.while_loop(
         lambda carry: is_open(carry[0], carry[2]), body, (init[0], unrefined) + init[1:])
     return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+
+def _lowest(bound: jax.Array) -> jax.Array:
+    """Column of each row's lowest value, the first among equals (top_k's choice): (S, K)
+    -> (S, 1). As a min and a masked index min: XLA's top_k, and its argmin (a two-operand
+    reduction), were slower (pendulum explain: 10% with top_k)."""
+    columns = jnp.arange(bound.shape[1])
+    first = jnp.min(jnp.where(bound == jnp.min(bound, axis=1, keepdims=True), columns, bound.shape[1] - 1), axis=1)
+    return first[:, None]
 
 
 def refined_bounds(solver, contrast, n, m, output_bounded, sparse, feasibility) -> bool:

@@ -225,7 +225,9 @@ def _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts):
         u = e_near / (jnp.linalg.norm(e_near, axis=-2, keepdims=True) + 1e-30)
         e_u, c_u = jnp.sum(u * e0, axis=-2), jnp.sum(u[..., :, None, :] * scaled, axis=-3)
     else:
-        e_u, c_u = e0[..., 0, :], jnp.broadcast_to(scaled[..., 0, :, :], d_lower.shape)
+        # Left unbroadcast: XLA would hoist a per-state copy of the leaves' coefficients
+        # out of explain's chunk loop and read it back per chunk (pendulum: 7% slower).
+        e_u, c_u = e0[..., 0, :], scaled[..., 0, :, :]
     moved_l0 = wts.sparsity * jnp.sum(moved, axis=-2)                      # the L0 of reaching the box
     return (_one_output_minimum(e_u, c_u, d_lower, d_upper, wts) + moved_l0) * (1 - 1e-6)
 

@@ -486,6 +486,19 @@ def test_unrolled_cholesky_solves_spd_systems(m):
                                np.linalg.solve(spd.astype(np.float64), b), rtol=1e-3, atol=1e-4)
 
 
+def test_lowest_picks_top_ks_column():
+    """The exact path's leaf choice for k = 1 equals top_k's: the first of equal lowest
+    bounds, column 0 where every bound is +inf."""
+    from lmtcfe_jax.explain import _lowest
+    rng = np.random.default_rng(0)
+    bound = rng.integers(0, 4, size=(64, 9)).astype(np.float32)   # many ties
+    bound[rng.random(bound.shape) < 0.3] = np.inf
+    bound[5] = np.inf
+    want = np.asarray(jax.lax.top_k(-jnp.asarray(bound), 1)[1])
+    np.testing.assert_array_equal(np.asarray(_lowest(jnp.asarray(bound))), want)
+    assert want[5, 0] == 0
+
+
 def _bound_case(case):
     """A reference case's leaf optima J (states, leaves) and, in float32, its tree, states,
     references, constraints and weights, for checking bounds leaf by leaf."""
