@@ -27,6 +27,12 @@ import numpy as np
 from lmtcfe_jax.problem import LeafProblem, Weights, objective, single_output_move
 
 
+# Refinement steps of the active set's free-block solve against the exact system. The
+# docking tree's free blocks reach condition numbers of 2e6; in float32 one step left leaf
+# optima up to 1.5e-3 (relative) above the float64 optimum, three cut that 10-100x.
+KKT_REFINEMENTS = 3
+
+
 class SolverOptions(NamedTuple):
     """Static solver settings (hashable)."""
 
@@ -39,7 +45,10 @@ class SolverOptions(NamedTuple):
     lagrangian_rounds: int = 3     # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
-    active_set_iterations: int = 16  # exact active-set steps after proximal gradient (target)
+    # Exact active-set steps after proximal gradient (target). With 16, 3.5% of the docking
+    # tree's 64-lane blocks still had a lane running (a lane stuck at a false optimum was up
+    # to 9% above the optimum); 32 finished them all.
+    active_set_iterations: int = 32
     max_subset_dim: int = 4        # target mode with L0: enumerate supports up to this m
     projected_iterations: int = 20  # steps with a feasibility projection (200 gave the same J)
     # Target mode with several outputs: coordinate-descent sweeps of the refined bound that
@@ -320,7 +329,8 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
             rhs = jnp.where(free, -w * sign - grad0 - _matvec(hessian, jnp.where(pinned, d, 0.0)), d)
             factor = _cholesky(exact + jnp.diag(ridge))
             solution = _cholesky_solve(factor, rhs)
-            solution = solution + _cholesky_solve(factor, rhs - _matvec(exact, solution))
+            for _ in range(KKT_REFINEMENTS):
+                solution = solution + _cholesky_solve(factor, rhs - _matvec(exact, solution))
             return solution, jnp.zeros(n, d.dtype)
         active = upper_active | lower_active
         bound = jnp.where(upper_active, jnp.where(finite_hi, p.e_upper, 0.0),

@@ -486,6 +486,59 @@ def test_unrolled_cholesky_solves_spd_systems(m):
                                np.linalg.solve(spd.astype(np.float64), b), rtol=1e-3, atol=1e-4)
 
 
+# Two docking-tree leaf problems (target mode, beta = 10, 8 features, 5 outputs) whose
+# free blocks are ill-conditioned: with one refinement of the active set's solve and 16
+# steps, the leaf optimum came out 5.7e-4 and 4.6e-4 (relative) above float64's.
+_DOCKING_WEIGHTS = dict(
+    feature=[0.051968552, 0.047163438, 0.15952066, 0.09820016, 0.16846524, 0.74702847, 1.4679126, 1.3319846],
+    output=[1.2959883e-02, 2.1525782e-03, 1.6664534e+00, 2.8247505e-03, 2.4698546e+00])
+_ILL_CONDITIONED_LEAVES = [
+    dict(x=[10.803691, 5.1589813, 2.5911844, 3.342823, 0.6903868, 0.2052017, 0.0, 0.0],
+         lower=[9.6697168, 3.581917, 2.2797146, 8.5067749e-04, -3.0400071, -0.16473673, -0.48140985, -0.31200698],
+         upper=[15.241321, 10.569423, 3.128618, 10.184134, 2.8959358, 1.1739004, 0.19982967, 0.43875244],
+         coef=[[-0.705542684, 1.17305326, -3.16437912, 1.80602968, -0.532554626, -6.36295652, -27.1211224, 25.0728073],
+               [0.111955136, -0.0855061784, -0.429115891, 0.251926899, 0.5515728, -1.33744133, -1.17772675, 2.19774222],
+               [0.00785316713, -0.106953412, 0.151898012, 0.02103623, -0.24112007, -0.23848787, -2.20299697, 4.0920577],
+               [-0.00987343676, -0.0757843331, 0.057800144, 0.0310811047, 0.240974277, 0.246574134, 2.71517777, 0.111343406],
+               [0.026113959, -0.17833811, 0.258931667, 0.0285495799, -0.186169714, -0.795111001, -3.6092267, 4.53248215]],
+         e0=[-7.8072286, -0.60643387, 0.13036996, -0.13294029, 0.13512963]),
+    dict(x=[10.40828, -6.9143314, 1.3439186, 4.5142994, -0.2290852, 0.33580375, 0.06341243, -0.17983428],
+         lower=[7.1181335, -10.633442, 1.4624943, 8.5067749e-04, -3.0400071, -0.16473673, -0.48140985, -0.31200698],
+         upper=[8.575528, -4.080645, 3.128618, 10.184134, 2.8959358, 1.1739004, 0.19982967, 0.43875244],
+         coef=[[-1.13898706, 1.51863205, -0.532262802, -3.07913589, -9.20910931, -4.58241272, 20.5644913, 28.151062],
+               [1.62431085, 0.0699996203, -14.7420549, 1.63626826, 3.30774736, -16.2820854, -118.110489, -42.4636459],
+               [0.0530245043, -0.0658710971, 0.193617433, -0.236310363, -0.41690892, -0.0977976322, -1.7379092, 0.856523633],
+               [2.33889532, 0.296764612, -12.2975798, 2.76234579, 8.24644566, 16.3662663, 57.5979538, 1.30382049],
+               [0.107630074, -0.0909872949, -0.0749594048, -0.261605203, -0.237986654, 0.189161316, -3.59568524, 1.63195336]],
+         e0=[-5.696656, 7.5777264, 0.13379481, 8.432768, 0.24829909]),
+]
+
+
+@pytest.mark.parametrize("leaf", range(len(_ILL_CONDITIONED_LEAVES)))
+def test_active_set_reaches_the_float64_optimum_of_ill_conditioned_leaves(leaf):
+    import cvxpy as cp
+    from lmtcfe_jax.problem import LeafProblem, Weights, objective
+    from lmtcfe_jax.solve import SolverOptions, leaf_curvature, solve_leaf
+
+    case = {k: np.asarray(v, np.float32) for k, v in _ILL_CONDITIONED_LEAVES[leaf].items()}
+    w, v = (np.asarray(_DOCKING_WEIGHTS[k], np.float32) for k in ("feature", "output"))
+    n = case["e0"].shape[0]
+    p = LeafProblem(**{k: jnp.asarray(a) for k, a in case.items()}, e_lower=jnp.full(n, -jnp.inf),
+                    e_upper=jnp.full(n, jnp.inf), feasible=jnp.asarray(True))
+    wts = Weights(jnp.asarray(w), jnp.asarray(v), jnp.asarray(1e-6 / w), jnp.float32(10.0), jnp.float32(0.0))
+    x_new = solve_leaf(p, wts, leaf_curvature(p.coef[None], wts.output)[0], SolverOptions(), False, False, False)
+    found = float(objective(p, x_new, wts))
+
+    c64 = {k: a.astype(np.float64) for k, a in case.items()}
+    d = cp.Variable(c64["x"].shape[0])
+    exact = cp.Problem(cp.Minimize(w.astype(np.float64) @ cp.abs(d) + 10.0 * cp.sum(
+        cp.multiply(v.astype(np.float64), cp.square(c64["e0"] + c64["coef"] @ d)))),
+        [d >= c64["lower"] - c64["x"], d <= c64["upper"] - c64["x"]])
+    exact.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    assert found <= exact.value * (1 + 1e-5), (found, exact.value)
+    assert found >= exact.value * (1 - 1e-5), (found, exact.value)   # the same problem in both
+
+
 def test_lowest_picks_top_ks_column():
     """The exact path's leaf choice for k = 1 equals top_k's: the first of equal lowest
     bounds, column 0 where every bound is +inf."""
