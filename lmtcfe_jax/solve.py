@@ -45,10 +45,9 @@ class SolverOptions(NamedTuple):
     lagrangian_rounds: int = 3     # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
-    # Exact active-set steps after proximal gradient (target). With 16, 3.5% of the docking
-    # tree's 64-lane blocks still had a lane running (a lane stuck at a false optimum was up
-    # to 9% above the optimum); 32 finished them all.
-    active_set_iterations: int = 32
+    # Exact active-set steps after proximal gradient (target). With 16, one of the docking
+    # tree's 7,284 open leaf problems stopped 9% above its optimum; 24 (and 32) reached it.
+    active_set_iterations: int = 24
     max_subset_dim: int = 4        # target mode with L0: enumerate supports up to this m
     projected_iterations: int = 20  # steps with a feasibility projection (200 gave the same J)
     # Target mode with several outputs: coordinate-descent sweeps of the refined bound that
