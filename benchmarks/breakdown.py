@@ -80,8 +80,7 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
     # The problem constants as explain builds them from its defaults.
     lower, upper = (jnp.asarray(b, jnp.float32) for b in app.input_bounds)
     cons = Constraints(lower, upper, jnp.full(n, -jnp.inf), jnp.full(n, jnp.inf), jnp.zeros(m, bool))
-    wts = Weights(1 / tree.feature_scale, 1 / tree.output_scale ** 2, 1e-6 * tree.feature_scale,
-                  jnp.float32(beta), jnp.float32(0.0))
+    wts = Weights.of_scales(tree.feature_scale, tree.output_scale, jnp.float32(beta), jnp.float32(0.0))
     chunk = min(auto_state_chunk(L, m), num_states)   # as explain sizes its chunks
     usable = num_states - num_states % chunk
     boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, None, 0, None))

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.ordering import box_distance, tree_order_key
-from lmtcfe_jax.problem import (CHANGE_TOLERANCE, MAX_PROJECTED_DIM, Constraints, LeafProblem, Weights,
+from lmtcfe_jax.problem import (MAX_PROJECTED_DIM, Constraints, LeafProblem, Weights,
                                 feasible_box, leaf_problem, lower_bounds, objective,
                                 objective_of_error, refined_lower_bound)
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, output_bounds_met, solve_leaf
@@ -319,9 +319,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
              num_candidates, ordering, target_tolerance, correction_rounds, target_rounds, state_chunk,
              leaf_chunk, solver) -> Explanation:
     B, m = states.shape
-    wts = Weights(feature=1.0 / feature_scale, output=1.0 / output_scale ** 2,
-                  change_tol=CHANGE_TOLERANCE * feature_scale, quadratic=quadratic,
-                  sparsity=sparsity)
+    wts = Weights.of_scales(feature_scale, output_scale, quadratic, sparsity)
     finite = jnp.all(jnp.isfinite(states), axis=1)
     # Non-finite rows are solved at the data centre, then reported as invalid.
     x = jnp.where(finite[:, None], states, (tree.data_lower + tree.data_upper) / 2)

@@ -45,6 +45,13 @@ class Weights(NamedTuple):
     quadratic: jax.Array    # q: scalar, -alpha (contrast) or +beta (target)
     sparsity: jax.Array     # lambda: scalar
 
+    @classmethod
+    def of_scales(cls, feature_scale, output_scale, quadratic, sparsity) -> "Weights":
+        """The weights of the problem with these scales: w = 1/feature_scale,
+        v = 1/output_scale^2, a change tolerance of CHANGE_TOLERANCE feature scales."""
+        return cls(feature=1.0 / feature_scale, output=1.0 / output_scale ** 2,
+                   change_tol=CHANGE_TOLERANCE * feature_scale, quadratic=quadratic, sparsity=sparsity)
+
 
 class Constraints(NamedTuple):
     """Constraints shared by every state: input bounds, output bounds, immutables."""
