@@ -41,11 +41,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import yaml
-from brax.envs.base import State
 from flax import struct
 
 from lmtcfe_jax.envs import vessel as vs
-from lmtcfe_jax.envs.base import PureJaxEnv
+from lmtcfe_jax.envs.base import PureJaxEnv, State
 
 CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "docking.yaml"
 EPISODE_LENGTH = 400

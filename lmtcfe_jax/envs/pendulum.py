@@ -26,10 +26,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import State
 from flax import struct
 
-from lmtcfe_jax.envs.base import PureJaxEnv
+from lmtcfe_jax.envs.base import PureJaxEnv, State
 
 EPISODE_LENGTH = 200  # gymnasium's TimeLimit for Pendulum-v1
 
