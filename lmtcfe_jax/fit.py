@@ -106,6 +106,14 @@ class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
         self.feature_groups = feature_groups
         self.group_gain_fraction = group_gain_fraction
 
+    # Estimator tags: multi-output y, y required. scikit-learn >= 1.6 reads
+    # __sklearn_tags__; scikit-learn 1.5 reads _more_tags.
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        tags.target_tags.required = True
+        return tags
+
     def _more_tags(self):
         return {"multioutput": True, "requires_y": True}
 
