@@ -69,7 +69,6 @@ class App:
     tolerance: float                   # validity, in output scales
     feature_names: tuple
     feasibility: Callable              # x_cf (B, m) -> (residual (B,), feasible (B,) bool)
-    feasibility_label: str
     projection: object                 # the feasibility projection explain() can keep
 
     @functools.cached_property
@@ -82,38 +81,26 @@ class App:
         return paper_baseline.Problem.of("target", self.input_bounds, beta=beta)
 
 
+# The application settings of the comparison: the pendulum in the paper's features and
+# both with their feasibility projection (kept apart from the plain library runs).
+SETTINGS = {"pendulum": {"view": "xy", "feasibility": "circle"}, "docking": {"feasibility": "pose"}}
+
+
 def application(name: str, num_states: int, seed: int = 0) -> App:
-    """The pendulum (xy view) or the docking vessel with the shipped policy and surrogate,
-    ``num_states`` on-policy states and their targets."""
+    """The pendulum (xy view) or the docking vessel as ``lmtcfe explain`` prepares it in
+    target mode (the shipped policy and surrogate, ``num_states`` on-policy states, the
+    application's default targets, target tolerance and input bounds)."""
     from lmtcfe_jax import apps
 
-    if name == "pendulum":
-        view, policy, tree, _ = apps.load_pendulum("xy")
-        black_box = jax.jit(view.black_box(policy))
-        states = apps.on_policy_states(policy, view, num_states, seed)
-        targets = apps.pendulum_targets(np.asarray(black_box(states)), 0.5)
-
-        def feasibility(x_cf):
-            residual = apps.circle_residual(view, x_cf)
-            return residual, residual <= apps.FEASIBLE_TOLERANCE
-        return App(name, tree, black_box, states, targets, apps.view_input_bounds(view, tree), 0.05,
-                   view.feature_names, feasibility, f"|x²+y²−1| <= {apps.FEASIBLE_TOLERANCE:g}",
-                   apps.circle_feasibility("xy"))
-    if name == "docking":
-        env, view, policy, tree, _ = apps.load_docking()
-        black_box = jax.jit(view.black_box(policy))
-        states = np.asarray(apps.docking_sampler(policy, env)(jax.random.PRNGKey(seed), num_states))
-        targets = apps.docking_targets(np.asarray(black_box(states)), 0, 5.0)
-
-        def feasibility(x_cf):
-            feasible, _, err = apps.docking_pose_feasibility(env, x_cf)
-            return np.max(err / np.asarray(apps.DOCKING_POSE_TOLERANCE), axis=-1), feasible
-        tol = apps.DOCKING_POSE_TOLERANCE
-        return App(name, tree, black_box, states, targets, apps.view_input_bounds(view, tree), 0.1,
-                   view.feature_names, feasibility,
-                   f"pose-consistent (|Δd_obs| <= {tol[0]:g} m, |Δψ_obs| <= {tol[1]:g} rad); residual in tolerances",
-                   apps.DockingPose(env))
-    raise ValueError(f"unknown application {name!r}: pendulum or docking")
+    if name not in SETTINGS:
+        raise ValueError(f"unknown application {name!r}: {' or '.join(SETTINGS)}")
+    app = apps.get(name)
+    job = app.prepare({**app.defaults, **SETTINGS[name], "mode": "target", "states": num_states,
+                       "seed": seed, "figure_states": 0, "out": None})
+    kwargs = job.explain_kwargs
+    return App(name, job.tree, job.black_box, job.states, kwargs["target"], kwargs["input_bounds"],
+               kwargs["target_tolerance"], tuple(job.feature_names), job.feasibility_check,
+               kwargs["feasibility"])
 
 
 # ----------------------------------------------------------------------------- methods

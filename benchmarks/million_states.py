@@ -5,8 +5,8 @@
 The shipped docking policy and its 312-leaf surrogate, with the settings of
 ``lmtcfe explain docking`` (contrast mode, candidates "all", every counterfactual verified
 by the policy, input bounds = the view's bounds within the tree's data bounds): the job is
-built by ``apps.prepare_docking`` from ``apps.DOCKING_DEFAULTS`` (with one state, which is
-not used), so its explain options are reused as they are. States come from
+prepared by the registry (``apps.get("docking")``) from its defaults (with one state, which
+is not used), so its explain options are reused as they are. States come from
 ``apps.docking_sampler`` (the deterministic policy's episodes), ``--chunk`` at a time with
 key fold_in(PRNGKey(seed), chunk index); every chunk is explained by one ``explain`` call
 of the same shape (one compiled program; the last chunk is sampled in full and only its
@@ -125,8 +125,8 @@ def main(argv=None):
     t_start = time.perf_counter()
 
     # The docking job's own settings; its one sampled state is not used.
-    job = apps.prepare_docking({**apps.DOCKING_DEFAULTS, "states": 1, "figure_states": 0,
-                                "seed": args.seed, "out": None})
+    app = apps.get("docking")
+    job = app.prepare({**app.defaults, "states": 1, "figure_states": 0, "seed": args.seed, "out": None})
     env, _, policy, _, _ = apps.load_docking()
     sampler = apps.docking_sampler(policy, env)
     kwargs = job.explain_kwargs

@@ -43,11 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-# Defaults chosen on the pendulum (xy, 1000 on-policy states, targets ±0.5 N·m, tolerance
-# 0.05) and the docking vessel (1000 states, bow thruster ±5 N, tolerance 0.1): 100 % met
-# on both; 50-300 steps and learning rates 0.005-0.05 give the same median J; 0.1 or
-# growth 10 lose a few pendulum states. DiCE: "random" had the lowest J of DiCE's
-# model-agnostic methods on 50 pendulum states (kdtree, genetic: all valid but farther).
+# The peer methods' settings in benchmarks/compare.py.
 WACHTER_STEPS = 150          # Adam steps per λ round
 WACHTER_ROUNDS = 8           # λ = β, β·growth, ..., β·growth^(rounds−1)
 WACHTER_GROWTH = 3.0
@@ -161,7 +157,7 @@ def wachter_counterfactuals(black_box, states, targets, *, feature_scale, output
                             lower, upper, beta: float = 1.0, steps: int = WACHTER_STEPS,
                             learning_rate: float = WACHTER_LEARNING_RATE,
                             rounds: int = WACHTER_ROUNDS, growth: float = WACHTER_GROWTH,
-                            tolerance: float = 0.05, l1: str = WACHTER_L1, feasibility=None,
+                            tolerance: float, l1: str = WACHTER_L1, feasibility=None,
                             init_noise: float = 0.0,
                             seed: int = 0):
     """Wachter-style counterfactuals of ``states`` (B, m) for ``targets`` (B, n) or (n,)

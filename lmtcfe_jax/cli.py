@@ -41,7 +41,7 @@ import numpy as np
 import yaml
 
 from lmtcfe_jax import apps
-from lmtcfe_jax.apps import ConfigError, PENDULUM_DEFAULTS, SYNTHETIC_DEFAULTS  # noqa: F401
+from lmtcfe_jax.apps import ConfigError
 
 # Options of ``lmtcfe explain`` and the setting each one sets.
 _OPTIONS = ("states", "mode", "target", "view", "feasibility", "immutable_obstacle",
@@ -196,7 +196,7 @@ def _run(app, config: dict, progress: _Progress) -> int:
     print(job.title)
     if job.fidelity is not None:
         print(f"surrogate: {job.tree.num_leaves} leaves; {job.fidelity}")
-    c = apps._common(config)
+    c = apps.check_common(config)
     kwargs = job.explain_kwargs
     devices = len(jax.local_devices())
     print(f"explaining {len(job.states)} states ({kwargs['mode']} mode, "
@@ -288,9 +288,9 @@ def _json_default(value):
 
 def console_main() -> int:
     """The ``lmtcfe`` command: :func:`main` with the CPU exposed as one XLA device per core,
-    which ``explain`` splits its batches across (the docking job with target rounds: 1.6x
-    on 2 cores), unless ``XLA_FLAGS`` already sets the device count. XLA reads the flag
-    when jax first starts a backend, which importing this module does not do."""
+    which ``explain`` splits its batches across, unless ``XLA_FLAGS`` already sets the
+    device count. XLA reads the flag when jax first starts a backend, which importing this
+    module does not do."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()

@@ -59,7 +59,7 @@ def main(argv=None) -> None:
                                  holdout=int(s["holdout"]), estimator=estimator, output_names=names)
     seconds = time.perf_counter() - t0
     # Off-policy: uniform states in the tree's data box (counterfactuals leave the policy's
-    # states; most such boxes' points are no real pose, see apps.docking_pose_feasibility).
+    # states; most such boxes' points are no real pose, see envs.docking_geometry.docking_pose_feasibility).
     lo, hi = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
     rng = np.random.default_rng(int(s["seed"]))
     X_u = rng.uniform(lo, hi, (int(s["holdout"]), len(lo))).astype(np.float32)

@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lmtcfe_jax import LinearModelTreeRegressor, fit_surrogate, policies, views  # noqa: E402
+from lmtcfe_jax.apps import pendulum_sampler  # noqa: E402
 from lmtcfe_jax.fidelity import FidelityReport  # noqa: E402
-from lmtcfe_jax.policies.train import on_policy_sampler  # noqa: E402
 from lmtcfe_jax.sampling import label  # noqa: E402
 
 
@@ -36,7 +36,7 @@ def fit_view(view_name: str, cfg: dict, out: Path) -> dict:
     policy = policies.load(path=out / "policy.npz")
     view = views.get(cfg["env"], view_name)
     black_box = view.black_box(policy)
-    sampler = on_policy_sampler(policy, view, cfg["env"], cfg["episode_length"])
+    sampler = pendulum_sampler(policy, view, cfg["episode_length"])
     estimator = LinearModelTreeRegressor(max_leaves=int(s["max_leaves"]),
                                          **s.get("estimator", {}))
     t0 = time.perf_counter()

@@ -1,8 +1,11 @@
-"""Shared fixtures: small random linear model trees and states.
+"""Shared fixtures: small random linear model trees and states, and brax's inference of
+a policy file.
 
 ``random_tree(seed, m, n, num_leaves)`` takes the split structure of a
 DecisionTreeRegressor fitted on random data and draws random linear models per leaf
 (FlatTree.from_arrays), so boxes are irregular and leaves disagree strongly.
+``brax_policy(desc, params, normalizer)`` is brax's own deterministic PPO inference on a
+policy file's parameters, the reference the shipped policies are checked against.
 """
 
 from __future__ import annotations
@@ -61,6 +64,27 @@ def tree_prediction(tree, X):
     coef = np.asarray(tree.coef, np.float64)[leaf]
     return np.einsum("bnm,bm->bn", coef, np.asarray(X, np.float64)) + np.asarray(
         tree.intercept, np.float64)[leaf], leaf
+
+
+def brax_policy(desc, params, normalizer):
+    """brax's deterministic inference function (obs (B, obs_size) -> tanh(mean) (B,
+    action_size), in [−1, 1]) on the policy parameters ``params`` and observation
+    ``normalizer`` (mean, std) of a policy file described by ``desc``."""
+    import jax
+    import jax.numpy as jnp
+    from brax.training.acme import running_statistics
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    from lmtcfe_jax.policies import train
+
+    net_cfg = {"policy_hidden_layer_sizes": desc["hidden_layer_sizes"],
+               "value_hidden_layer_sizes": [8], "activation": desc["activation"]}
+    nets = train.network_factory(net_cfg)(desc["obs_size"], desc["action_size"],
+                                          preprocess_observations_fn=running_statistics.normalize)
+    state = running_statistics.init_state(jnp.zeros(desc["obs_size"]))
+    state = state.replace(mean=jnp.asarray(normalizer[0]), std=jnp.asarray(normalizer[1]))
+    inference = ppo_networks.make_inference_fn(nets)((state, params), deterministic=True)
+    return lambda obs: inference(obs, jax.random.PRNGKey(0))[0]
 
 
 def explain_or_skip():

@@ -1,5 +1,6 @@
 """`lmtcfe explain docking`: the shipped surrogate's fidelity, the CLI job (tables, figure,
-results), the pose reconstruction and the physical feasibility check."""
+results), the on-policy sampler, the pose reconstruction and the physical feasibility check
+(lmtcfe_jax.envs.docking_geometry)."""
 
 from __future__ import annotations
 
@@ -11,13 +12,13 @@ import numpy as np
 import pytest
 
 from lmtcfe_jax import apps, envs, policies
-from lmtcfe_jax.fidelity import FidelityReport
 from lmtcfe_jax.cli import main as cli_main
+from lmtcfe_jax.envs import docking_geometry as geometry
 from lmtcfe_jax.envs.docking import VesselState
+from lmtcfe_jax.fidelity import FidelityReport
+from lmtcfe_jax.rollout import rollout_program
 
-# Measured for the shipped tree (scripts/fit_docking_surrogate.py): on-policy held-out R²
-# 0.969 (F_bow), 0.994, 0.987, 0.992, 0.964 (alpha_stbd).
-R2_MIN = 0.95
+R2_MIN = 0.95   # the shipped tree's R² per output: lmtcfe_jax/policies/docking/surrogate.txt
 
 
 @pytest.fixture(scope="module")
@@ -47,14 +48,14 @@ def test_pose_reconstruction_round_trips(env):
     eta = np.stack([rng.uniform(5, 35, 50), rng.uniform(5, 25, 50), rng.uniform(-3, 3, 50)], -1)
     rel = np.asarray(jax.vmap(lambda e: jnp.concatenate(
         [env.berth_error(e)[2], env.berth_error(e)[1][None]]))(jnp.asarray(eta, jnp.float32)))
-    back = apps.docking_pose(env.berth, rel[:, 0], rel[:, 1], rel[:, 2])
+    back = geometry.docking_pose(env.berth, rel[:, 0], rel[:, 1], rel[:, 2])
     np.testing.assert_allclose(back[:, :2], eta[:, :2], atol=1e-4)
     np.testing.assert_allclose(np.angle(np.exp(1j * (back[:, 2] - eta[:, 2]))), 0, atol=1e-5)
 
 
 def test_feasibility_true_for_real_states(env, sampler):
     obs = sampler(jax.random.PRNGKey(1), 256)
-    feasible, pose, err = apps.docking_pose_feasibility(env, obs)
+    feasible, pose, err = geometry.docking_pose_feasibility(env, obs)
     assert feasible.shape == (256,) and pose.shape == (256, 3)
     assert feasible.mean() == 1.0, err[~feasible]
     # the env's observation of the reconstructed pose is the state itself
@@ -67,14 +68,14 @@ def test_feasibility_false_for_an_inconsistent_obstacle_observation(env, sampler
     obs = sampler(jax.random.PRNGKey(2), 16)
     moved = obs.copy()
     moved[:, 3] += 1.0                       # d_obs 1 m off what the pose gives
-    assert not apps.docking_pose_feasibility(env, moved)[0].any()
+    assert not geometry.docking_pose_feasibility(env, moved)[0].any()
     nan = obs.copy()
     nan[0] = np.nan
-    assert not apps.docking_pose_feasibility(env, nan)[0][0]
+    assert not geometry.docking_pose_feasibility(env, nan)[0][0]
 
 
 def test_pose_projection_makes_obstacle_observations_follow_the_pose(env, sampler):
-    pose = apps.DockingPose(env)
+    pose = geometry.DockingPose(env)
     obs = jnp.asarray(sampler(jax.random.PRNGKey(3), 8))
     assert float(jnp.max(pose.residual(obs))) < 1e-4        # real states are consistent
     lower, upper = jnp.full(8, -jnp.inf).at[3].set(0.0), jnp.full(8, jnp.inf)
@@ -82,7 +83,7 @@ def test_pose_projection_makes_obstacle_observations_follow_the_pose(env, sample
     projected = jax.vmap(pose.project, (0, None, None))(moved, lower, upper)
     np.testing.assert_array_equal(np.asarray(projected[:, [0, 1, 2, 5, 6, 7]]),
                                   np.asarray(moved[:, [0, 1, 2, 5, 6, 7]]))
-    assert apps.docking_pose_feasibility(env, np.asarray(projected))[0].all()
+    assert geometry.docking_pose_feasibility(env, np.asarray(projected))[0].all()
     # Where the pose's d_obs lies outside the box there is no consistent point: NaN.
     tight = lower.at[3].set(100.0)
     assert np.isnan(np.asarray(pose.project(moved[0], tight, upper))).all()
@@ -98,13 +99,23 @@ def test_cli_docking_with_the_pose_projection_is_pose_consistent(tmp_path):
     assert summary["feasible_share"] == 1.0
 
 
-def test_samplers_for_the_same_policy_share_one_rollout_program(env, sampler):
+def test_samplers_for_the_same_policy_and_env_share_one_rollout_program(env, sampler):
     policy = policies.load("docking")
-    again = apps.docking_sampler(policy, env)
-    hits = apps._docking_rollout.cache_info().hits
-    apps.docking_sampler(policy, env)
-    assert apps._docking_rollout.cache_info().hits == hits + 1
-    np.testing.assert_array_equal(again(jax.random.PRNGKey(4), 64), again(jax.random.PRNGKey(4), 64))
+    steps = apps.DOCKING_ROLLOUT_STEPS
+    program = rollout_program(policy, env, env.step_command, steps)
+    assert rollout_program(policy, env, env.step_command, steps) is program
+    first, again = apps.docking_sampler(policy, env), apps.docking_sampler(policy, env)
+    states = first(jax.random.PRNGKey(4), 64)
+    np.testing.assert_array_equal(again(jax.random.PRNGKey(4), 64), states)
+    np.testing.assert_array_equal(sampler(jax.random.PRNGKey(4), 64), states)   # same file
+
+
+def test_apps_reexports_the_docking_geometry():
+    assert apps.DockingPose is geometry.DockingPose
+    assert apps.docking_pose_feasibility is geometry.docking_pose_feasibility
+    assert apps.DOCKING_POSE_TOLERANCE == geometry.DOCKING_POSE_TOLERANCE
+    with pytest.raises(AttributeError, match="no attribute 'docking_posture'"):
+        apps.docking_posture  # noqa: B018
 
 
 def test_targets_shift_one_thruster():

@@ -8,11 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.training.acme import running_statistics
-from brax.training.agents.ppo import networks as ppo_networks
 
 from lmtcfe_jax import envs, policies, views
 from lmtcfe_jax.envs import docking as dk
 from lmtcfe_jax.policies import PolicyFormatError, io, train
+
+from conftest import brax_policy
 
 SCALE = np.array([14.0, 25.0, np.pi / 2, 25.0, np.pi / 2], np.float32)
 
@@ -23,17 +24,6 @@ def _observations(n=512, seed=0):
     rng = np.random.default_rng(seed)
     obs[:, 5:] += rng.normal(0, [0.3, 0.1, 0.1], (n, 3))  # some motion
     return obs.astype(np.float32)
-
-
-def _brax_policy(desc, params, normalizer):
-    net_cfg = {"policy_hidden_layer_sizes": desc["hidden_layer_sizes"],
-               "value_hidden_layer_sizes": [8], "activation": desc["activation"]}
-    nets = train.network_factory(net_cfg)(desc["obs_size"], desc["action_size"],
-                                          preprocess_observations_fn=running_statistics.normalize)
-    state = running_statistics.init_state(jnp.zeros(desc["obs_size"]))
-    state = state.replace(mean=jnp.asarray(normalizer[0]), std=jnp.asarray(normalizer[1]))
-    inference = ppo_networks.make_inference_fn(nets)((state, params), deterministic=True)
-    return lambda obs: inference(obs, jax.random.PRNGKey(0))[0]
 
 
 def test_shipped_policy_physical_units_and_brax_parity():
@@ -47,7 +37,7 @@ def test_shipped_policy_physical_units_and_brax_parity():
     act = np.asarray(policy(obs))
     assert act.shape == (512, 5) and act.dtype == np.float32
     assert np.all(np.abs(act) <= SCALE + 1e-5)
-    expected = SCALE * np.asarray(jax.jit(_brax_policy(desc, params, normalizer))(obs))
+    expected = SCALE * np.asarray(jax.jit(brax_policy(desc, params, normalizer))(obs))
     np.testing.assert_allclose(act, expected, atol=1e-4, rtol=1e-5)
     assert np.all(np.std(act, 0) > 0.01)  # every output varies with the state
     # the docking view is the observation itself
@@ -69,7 +59,7 @@ def test_export_round_trip_per_action_scale(tmp_path):
     policy = policies.load(path=path)
     desc, params, normalizer = io.read_policy(path)
     obs = _observations(128, 1)
-    expected = SCALE * np.asarray(_brax_policy(desc, pp, normalizer)(obs))
+    expected = SCALE * np.asarray(brax_policy(desc, pp, normalizer)(obs))
     np.testing.assert_allclose(np.asarray(jax.jit(policy)(obs)), expected, atol=1e-4, rtol=1e-5)
     g = jax.jit(jax.grad(lambda o: policy(o).sum()))(obs)
     assert g.shape == obs.shape and np.all(np.isfinite(np.asarray(g)))

@@ -11,7 +11,8 @@ import pytest
 from benchmarks import peers
 from lmtcfe_jax import apps
 
-TOLERANCE = 0.05
+PENDULUM = apps.get("pendulum").defaults
+TOLERANCE = PENDULUM["target_tolerance"]
 
 
 @pytest.fixture(scope="module")
@@ -20,9 +21,8 @@ def pendulum():
     black_box = jax.jit(view.black_box(policy))
     states = apps.on_policy_states(policy, view, 200, seed=0)
     states = states[::25]                                   # 8 states along the episodes
-    targets = apps.pendulum_targets(np.asarray(black_box(states)), 0.5)
-    lower = np.maximum(np.asarray(view.lower, np.float32), np.asarray(tree.data_lower, np.float32))
-    upper = np.minimum(np.asarray(view.upper, np.float32), np.asarray(tree.data_upper, np.float32))
+    targets = apps.pendulum_targets(np.asarray(black_box(states)), PENDULUM["target_shift"])
+    lower, upper = apps.view_input_bounds(view, tree)
     feature_scale, output_scale = peers.default_scales(tree)
     return dict(view=view, policy=policy, black_box=black_box, states=states, targets=targets, lower=lower,
                 upper=upper, feature_scale=feature_scale, output_scale=output_scale)

@@ -8,32 +8,19 @@ import numpy as np
 import pytest
 import yaml
 from brax.training.acme import running_statistics
-from brax.training.agents.ppo import networks as ppo_networks
 
-from lmtcfe_jax import FlatTree, policies, views
+from lmtcfe_jax import FlatTree, apps, policies, views
 from lmtcfe_jax.policies import PolicyFormatError, io, train
-from lmtcfe_jax.policies.train import on_policy_sampler
 
-R2_MIN = {"xy": 0.99, "theta": 0.99}  # measured 0.9968 (xy), 0.9972 (theta): surrogate_<view>.txt
+from conftest import brax_policy
+
+R2_MIN = {"xy": 0.99, "theta": 0.99}  # the shipped trees' R²: policies/pendulum/surrogate_<view>.txt
 
 
 def _observations(n=512, seed=0):
     rng = np.random.default_rng(seed)
     th = rng.uniform(-np.pi, np.pi, n)
     return np.stack([np.cos(th), np.sin(th), rng.uniform(-8, 8, n)], -1).astype(np.float32)
-
-
-def _brax_policy(desc, params, normalizer):
-    """brax's own deterministic inference function on the same parameters."""
-    net_cfg = {"policy_hidden_layer_sizes": desc["hidden_layer_sizes"],
-               "value_hidden_layer_sizes": [8], "activation": desc["activation"]}
-    nets = train.network_factory(net_cfg)(
-        desc["obs_size"], desc["action_size"],
-        preprocess_observations_fn=running_statistics.normalize)
-    state = running_statistics.init_state(jnp.zeros(desc["obs_size"]))
-    state = state.replace(mean=jnp.asarray(normalizer[0]), std=jnp.asarray(normalizer[1]))
-    inference = ppo_networks.make_inference_fn(nets)((state, params), deterministic=True)
-    return lambda obs: inference(obs, jax.random.PRNGKey(0))[0]
 
 
 def test_shipped_policy_matches_brax_inference():
@@ -44,7 +31,7 @@ def test_shipped_policy_matches_brax_inference():
     torque = np.asarray(policy(obs))
     assert torque.shape == (512, 1) and torque.dtype == np.float32
     assert np.all(np.abs(torque) <= 2.0)
-    expected = 2.0 * np.asarray(jax.jit(_brax_policy(desc, params, normalizer))(obs))
+    expected = 2.0 * np.asarray(jax.jit(brax_policy(desc, params, normalizer))(obs))
     np.testing.assert_allclose(torque, expected, atol=1e-5, rtol=1e-5)
     assert np.std(torque) > 0.1  # not a constant
 
@@ -64,7 +51,7 @@ def test_export_round_trip_of_fresh_brax_params(tmp_path):
     policy = policies.load(path=path)
     obs = _observations(256, 1)
     desc, params, normalizer = io.read_policy(path)
-    expected = 2.0 * np.asarray(_brax_policy(desc, policy_params, normalizer)(obs))
+    expected = 2.0 * np.asarray(brax_policy(desc, policy_params, normalizer)(obs))
     np.testing.assert_allclose(np.asarray(jax.jit(policy)(obs)), expected, atol=1e-5, rtol=1e-5)
     # jit-able inside a larger program and differentiable
     g = jax.jit(jax.grad(lambda o: policy(o).sum()))(obs)
@@ -156,7 +143,7 @@ def test_shipped_surrogate(view_name):
     assert len(fid["leaf_counts"]) == tree.num_leaves
     # the tree follows policy ∘ to_observation on fresh on-policy states
     policy = policies.load("pendulum")
-    X = on_policy_sampler(policy, view)(jax.random.PRNGKey(2024), 4000)
+    X = apps.pendulum_sampler(policy, view)(jax.random.PRNGKey(2024), 4000)
     y = np.asarray(jax.jit(view.black_box(policy))(X))
     err = np.asarray(tree.predict(X)) - y
     r2 = 1 - (err ** 2).sum() / ((y - y.mean()) ** 2).sum()

@@ -1,4 +1,6 @@
-"""fit_surrogate, hardest_states and FidelityReport."""
+"""fit_surrogate, hardest_states and FidelityReport; the on-policy rollout sampler."""
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +9,7 @@ import pytest
 
 from lmtcfe_jax.fidelity import FidelityReport
 from lmtcfe_jax.fit import LinearModelTreeRegressor
+from lmtcfe_jax.rollout import on_policy_sampler, rollout_program
 from lmtcfe_jax.sampling import fit_surrogate, hardest_states
 from lmtcfe_jax.tree import FlatTree
 
@@ -84,3 +87,56 @@ def test_fidelity_report_round_trip_and_checks():
         FidelityReport.compute(tree, X, Y, [60])
     with pytest.raises(ValueError, match="unknown FidelityReport fields"):
         FidelityReport.from_dict({**report.to_dict(), "typo": 1})
+
+
+# --------------------------------------------------------------------------- rollout
+class CountState(NamedTuple):
+    obs: jax.Array    # (step count t, the episode's draw u, the last action)
+    done: jax.Array
+
+
+class CountingEnv:
+    """obs (t, u, a): t counts steps from 0, u ~ U(0, 1) is drawn at reset, a is the last
+    action; ``done`` once t reaches ``ends_at`` (never with None)."""
+
+    def __init__(self, ends_at=None):
+        self.ends_at = ends_at
+
+    def reset(self, key):
+        return CountState(jnp.stack([0.0, jax.random.uniform(key), 0.0]), jnp.float32(0.0))
+
+    def step(self, state, action):
+        t = state.obs[0] + 1.0
+        done = jnp.float32(0.0) if self.ends_at is None else (t >= self.ends_at).astype(jnp.float32)
+        return CountState(jnp.stack([t, state.obs[1], action[0]]), done)
+
+
+def policy_of_u(obs):
+    """(B, 3) -> (B, 1): twice each episode's draw u."""
+    return 2.0 * obs[:, 1:2]
+
+
+def test_rollout_rows_are_step_major_and_inactive_after_done():
+    env = CountingEnv(ends_at=3)
+    obs, active = rollout_program(policy_of_u, env, env.step, 5)(jax.random.PRNGKey(0), 4)
+    obs, active = np.asarray(obs).reshape(5, 4, 3), np.asarray(active).reshape(5, 4)
+    np.testing.assert_array_equal(obs[:, :, 0], np.repeat(np.arange(5.0)[:, None], 4, 1))
+    assert np.all(obs[:, :, 1] == obs[:1, :, 1]) and len(np.unique(obs[0, :, 1])) == 4
+    np.testing.assert_allclose(obs[1:, :, 2], 2.0 * obs[1:, :, 1])      # the policy's action
+    # the states up to the step that ends the episode (t = 2 -> 3) count, later ones not
+    np.testing.assert_array_equal(active, np.repeat((np.arange(5) < 3)[:, None], 4, 1))
+    assert rollout_program(policy_of_u, env, env.step, 5) is rollout_program(policy_of_u, env, env.step, 5)
+
+
+@pytest.mark.parametrize("ends_at", [None, 3])
+def test_on_policy_sampler_draws_visited_states(ends_at):
+    env = CountingEnv(ends_at)
+    sampler = on_policy_sampler(policy_of_u, env, env.step, 5, episodes_end=ends_at is not None)
+    states = sampler(jax.random.PRNGKey(1), 37)
+    assert states.shape == (37, 3) and states.dtype == np.float32
+    np.testing.assert_array_equal(states, sampler(jax.random.PRNGKey(1), 37))
+    assert states[:, 0].max() == (4 if ends_at is None else 2)
+    if ends_at is None:   # ceil(37 / 5) = 8 whole episodes, 37 of their 40 states
+        assert len(np.unique(states[:, 1])) <= 8
+    else:                 # batches of at least 16 episodes
+        assert len(np.unique(states[:, 1])) > 8

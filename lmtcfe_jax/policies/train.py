@@ -164,37 +164,6 @@ def gymnasium_returns(policy: Callable, initial_states, episode_length: int = 20
     return np.asarray(out)
 
 
-def on_policy_sampler(policy: Callable, view, name: str = "pendulum",
-                      episode_length: int | None = None):
-    """``sampler(key, num) -> (num, k)`` states visited by the deterministic ``policy``
-    (obs -> torque N·m) in episodes from the reset distribution, in feature view ``view``.
-
-    Runs ``ceil(num / T)`` whole episodes of T steps (every visited state, the initial one
-    included, the last one not) and returns a random subset of ``num`` of them."""
-    env = envs.make(name)
-    T = envs.EPISODE_LENGTHS[name] if episode_length is None else episode_length
-
-    @functools.partial(jax.jit, static_argnums=1)
-    def visited(key, episodes):
-        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
-
-        def body(state, _):
-            obs = state.obs
-            return jax.vmap(env.step_torque)(state, policy(obs)), obs
-
-        _, obs = jax.lax.scan(body, state, None, length=T)
-        return obs.reshape(-1, obs.shape[-1])
-
-    def sampler(key, num):
-        k_roll, k_pick = jax.random.split(key)
-        episodes = -(-int(num) // T)
-        obs = visited(k_roll, episodes)
-        pick = jax.random.permutation(k_pick, obs.shape[0])[: int(num)]
-        return np.asarray(view.from_observation(obs[pick]), np.float32)
-
-    return sampler
-
-
 def script_arguments(name: str, description: str) -> argparse.ArgumentParser:
     """The options the training scripts share: --config (configs/<name>.yaml), --out (the
     shipped policy's folder), --timesteps, --evaluate-only."""

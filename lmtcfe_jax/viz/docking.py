@@ -2,9 +2,10 @@
 
 A counterfactual changes the 8 observations (x̃, ỹ, ψ̃, d_obs, ψ̃_obs, u, v, r), not the
 vessel's pose; the pose drawn for it is the one its berth-relative observations (x̃, ỹ, ψ̃)
-give (the berth pose is known: :func:`lmtcfe_jax.apps.docking_pose` inverts the relative
-pose). Whether that pose also reproduces the counterfactual's (d_obs, ψ̃_obs) is
-:func:`lmtcfe_jax.apps.docking_pose_feasibility`; an inconsistent one is drawn dashed.
+give (the berth pose is known: :func:`lmtcfe_jax.envs.docking_geometry.docking_pose`
+inverts the relative pose). Whether that pose also reproduces the counterfactual's
+(d_obs, ψ̃_obs) is :func:`lmtcfe_jax.envs.docking_geometry.docking_pose_feasibility`; an
+inconsistent one is drawn dashed.
 
 Frame as the env's (NED): x north (drawn up), y east (drawn right), heading ψ from north
 towards east. Drawn: the quay walls, the obstacles (grey), the berth (dotted hull outline),
@@ -21,6 +22,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
+from lmtcfe_jax.envs.docking_geometry import docking_pose, docking_pose_feasibility
 from lmtcfe_jax.explain import Explanation, Status
 
 STATE_COLOUR = "#d62728"
@@ -104,7 +106,6 @@ def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, r
     and at the pose of the counterfactual (black; dashed where that pose does not reproduce
     the counterfactual's d_obs, ψ̃_obs) with the policy's thrust at the counterfactual.
     Writes a PNG to ``path`` when given; returns the Figure (no pyplot)."""
-    from lmtcfe_jax.apps import docking_pose, docking_pose_feasibility
     if indices is None:
         indices = pick_states(result, num)
     indices = [int(i) for i in np.atleast_1d(indices)]
