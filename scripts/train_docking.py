@@ -161,6 +161,8 @@ def main(argv=None) -> None:
             _, params, _, seconds, _ = train.train_ppo(cfg, progress=progress, on_params=snapshot,
                                                        history=history)
             steps = int(cfg["ppo"]["num_timesteps"])
+        except ImportError as err:  # no training stack (brax PPO on jax < 0.10): say what to install
+            sys.exit(f"train_docking.py: {err}")
         except TimeUp:  # keep the weights of the last evaluation
             params, steps, seconds = latest["params"], int(latest["step"]), time.perf_counter() - t0
             print(f"stopped at the {limit / 60:.0f}-minute cap after {steps:,d} env steps", flush=True)

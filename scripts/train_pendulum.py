@@ -65,7 +65,10 @@ def main(argv=None) -> None:
     cfg, out = train.script_config(args)
     if not args.evaluate_only:
         print(f"PPO on {cfg['env']}: {cfg['ppo']}", flush=True)
-        _, params, _, seconds, history = train.train_ppo(cfg, progress=lambda s: print(s, flush=True))
+        try:
+            _, params, _, seconds, history = train.train_ppo(cfg, progress=lambda s: print(s, flush=True))
+        except ImportError as err:  # no training stack (brax PPO on jax < 0.10): say what to install
+            sys.exit(f"train_pendulum.py: {err}")
         print(f"trained in {seconds:.1f} s", flush=True)
         settings = {"seed": cfg["seed"], "episode_length": cfg["episode_length"],
                     "network": cfg["network"], "ppo": cfg["ppo"]}

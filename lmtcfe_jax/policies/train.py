@@ -54,8 +54,25 @@ def train_ppo(cfg: dict[str, Any], progress: Callable[[str], None] = print,
     ``on_params(step, params)``, when given, is called with the parameters at every
     evaluation (e.g. to export the latest policy while a long run goes on), before that
     evaluation's ``progress``; ``history``, when given, is the list the evaluation rows are
-    appended to (so that a caller stopping the run from ``progress`` keeps them)."""
-    from brax.training.agents.ppo import train as ppo
+    appended to (so that a caller stopping the run from ``progress`` keeps them).
+
+    Needs the training stack, ``pip install 'lmtcfe-jax[train]'`` (brax 0.14.2 on jax 0.9.2);
+    without it (brax absent, or a jax whose API brax's PPO no longer finds) this raises an
+    ImportError saying so before anything runs."""
+    import contextlib
+    import io as _io
+
+    install = ("install the training stack: pip install 'lmtcfe-jax[train]' (from a checkout: "
+               "pip install -e '.[train]'), i.e. brax 0.14.2, jax 0.9.2, jaxlib 0.9.2, "
+               "flax 0.12.6, e.g. in a virtual environment of its own")
+    try:
+        with contextlib.redirect_stdout(_io.StringIO()):  # mujoco's "Failed to import warp" lines
+            from brax.training.agents.ppo import train as ppo
+    except ImportError as err:
+        raise ImportError(f"PPO training needs brax ({err}); {install}") from err
+    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.10
+        raise ImportError(f"brax's PPO calls jax.device_put_replicated, which jax {jax.__version__} "
+                          f"no longer has (removed in jax 0.10); {install}")
 
     env = make_env(cfg)
     history = [] if history is None else history
