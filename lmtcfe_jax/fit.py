@@ -36,7 +36,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
-from lmtcfe_jax.tree import FlatTree
+from lmtcfe_jax.tree import FlatTree, leaf_support
 
 try:  # scikit-learn >= 1.6
     from sklearn.utils.validation import validate_data as _validate_data
@@ -89,7 +89,13 @@ class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
     scikit-learn conventions), ``coef_`` (nodes, n_outputs, n_features) and
     ``intercept_`` (nodes, n_outputs) of the leaf models in the data's units,
     ``node_samples_`` (nodes,), ``n_leaves_``, ``depth_``, ``data_lower_, data_upper_``
-    (n_features,), ``output_scale_`` (n_outputs,), ``n_features_in_``, ``n_outputs_``.
+    (n_features,), ``output_scale_`` (n_outputs,), ``n_features_in_``, ``n_outputs_``, and
+    the leaves' data support ``support_lower_, support_upper_`` (nodes, n_features) and
+    ``support_count_`` (nodes,): the min, max and number of the training samples that the
+    exported FlatTree sends to each leaf (float32 routing, ``tree.leaf_support``; rows of
+    branch nodes empty: +inf, -inf, 0).
+    A feature constant within a leaf's training samples gets the coefficient 0 exactly in
+    that leaf (it cannot be told apart from the intercept there).
     """
 
     def __init__(self, max_leaves=32, max_depth=None, min_samples_leaf=5, n_thresholds=32,
@@ -177,6 +183,8 @@ class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
         self.data_lower_ = X.min(axis=0)
         self.data_upper_ = X.max(axis=0)
         self.output_scale_ = y_scale
+        self.support_lower_, self.support_upper_, self.support_count_ = leaf_support(
+            left, right, self.feature_, self.threshold_, X)
         return self
 
     def _check_params(self, num, m, n):
@@ -247,7 +255,8 @@ class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
         return self.n_leaves_
 
     def to_flat_tree(self, *, feature_scale=None, output_scale=None) -> FlatTree:
-        """The fitted tree as a FlatTree, with the training data's bounds. feature_scale
+        """The fitted tree as a FlatTree, with the training data's bounds and each leaf's
+        data support (``support_lower_``...). feature_scale
         defaults to the data's range per feature, output_scale to ``output_scale_`` (each
         output's standard deviation, or ``1/sqrt(output_weights)``)."""
         check_is_fitted(self)
@@ -257,7 +266,9 @@ class LinearModelTreeRegressor(RegressorMixin, BaseEstimator):
             leaf_coef=self.coef_, leaf_intercept=self.intercept_,
             data_lower=self.data_lower_, data_upper=self.data_upper_,
             feature_scale=feature_scale,
-            output_scale=self.output_scale_ if output_scale is None else output_scale)
+            output_scale=self.output_scale_ if output_scale is None else output_scale,
+            support_lower=self.support_lower_, support_upper=self.support_upper_,
+            support_count=self.support_count_)
 
 
 # ------------------------------------------------------------------- helpers
@@ -596,10 +607,29 @@ def _grow(Z, Ys, bins, cuts, group_mask, *, max_leaves, max_depth, min_samples_l
 def _ridge_numpy(M, p, n, ridge):
     """Leaf models from moments, float64: M (N, K) -> w (N, p, n), intercept unpenalised.
 
-    The minimum-norm solution where a node's features are collinear or constant (possible
-    with ``ridge=0``): directions below 1e-10 of the largest eigenvalue get no weight."""
+    A feature constant in a node (its spread about the node's mean at most 1e-10 of its
+    second moment, the split objective's pivot tolerance) is left out of the node's model:
+    its weight is exactly 0. Otherwise the minimum-norm solution where a node's features
+    are collinear (possible with ``ridge=0``): directions below 1e-10 of the largest
+    eigenvalue get no weight. Nodes without a constant feature are solved all at once, as
+    if no node had one."""
     zz, zy, _ = _moment_layout(p, n)
     A, b = M[:, zz], M[:, zy]
+    count = A[:, -1, -1]
+    second = np.diagonal(A, axis1=1, axis2=2)[:, :-1]  # (N, p - 1) sums of z_j²
+    constant = second - A[:, :-1, -1] ** 2 / np.maximum(count, 1.0)[:, None] <= 1e-10 * second
     reg = np.where(np.arange(p) == p - 1, 1e-9 * np.maximum(A[:, -1:, -1], 1.0), ridge)  # (N, p)
     A = A + reg[:, :, None] * np.eye(p)
-    return np.linalg.pinv(A, rcond=1e-10, hermitian=True) @ b
+    w = np.linalg.pinv(A, rcond=1e-10, hermitian=True) @ b
+    nodes = np.flatnonzero(constant.any(axis=1))
+    if nodes.size:
+        # Constant features' rows and columns replaced by the node's count on the diagonal:
+        # the others' system is as without them, and their weight is set to 0 exactly.
+        keep = np.c_[~constant[nodes], np.ones(nodes.size, bool)]  # (R, p), intercept kept
+        block = keep[:, :, None] & keep[:, None, :]
+        diagonal = np.eye(p, dtype=bool) * np.maximum(count[nodes], 1.0)[:, None, None]
+        reduced = np.where(block, A[nodes], diagonal)
+        w_reduced = np.linalg.pinv(reduced, rcond=1e-10, hermitian=True) @ np.where(
+            keep[:, :, None], b[nodes], 0.0)
+        w[nodes] = np.where(keep[:, :, None], w_reduced, 0.0)
+    return w
