@@ -20,51 +20,72 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from lmtcfe_jax.files import read_arrays
+from lmtcfe_jax.files import atomic_open, read_arrays
 from lmtcfe_jax.policies.networks import ACTIVATIONS, DeterministicPolicy
 
 FORMAT_NAME = "lmtcfe-policy"
 FORMAT_VERSION = 1
+_DISTRIBUTION = "tanh_normal"  # the one the deterministic action action_scale · tanh(mean) is of
 
 
 class PolicyFormatError(ValueError):
-    """A policy file that cannot be read: not an npz, wrong marker or version, bad arrays."""
+    """A policy file that cannot be read, or a description that cannot be written: not an
+    npz, damaged, wrong marker or version, a description field of the wrong type, bad
+    arrays. The message names the file and the field or array, and what was expected."""
 
 
 def save_policy(path: str | os.PathLike, description: dict[str, Any], params: dict,
                 normalizer: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """Write a policy. ``params`` is the Flax ``{"params": {"hidden_i": {"kernel", "bias"}}}``
-    tree of brax's policy network (or its inner dict); ``normalizer`` is (mean, std) or None."""
+    tree of brax's policy network (or its inner dict); ``normalizer`` is (mean, std) or None.
+
+    The description and arrays are checked as :func:`read_policy` checks them
+    (PolicyFormatError) before anything is written, and the write is atomic: a failure
+    leaves a previous file at ``path`` as it was. A description that is not
+    JSON-serialisable raises TypeError."""
     inner = params.get("params", params)
     layers = sorted(inner, key=lambda k: int(k.split("_")[-1]))
     desc = dict(description)
     desc.update(format=FORMAT_NAME, format_version=FORMAT_VERSION,
                 num_layers=len(layers), normalizer=normalizer is not None)
-    arrays = {"description_json": np.array(json.dumps(desc, sort_keys=True))}
+    try:
+        text = json.dumps(desc, sort_keys=True)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{path}: the policy description is not JSON-serialisable ({err})") from err
+    arrays = {"description_json": np.array(text)}
     for name in layers:
         for leaf in ("kernel", "bias"):
             arrays[f"params/{name}/{leaf}"] = np.asarray(inner[name][leaf], np.float32)
     if normalizer is not None:
         arrays["normalizer/mean"] = np.asarray(normalizer[0], np.float32)
         arrays["normalizer/std"] = np.asarray(normalizer[1], np.float32)
-    _check(path, desc, arrays)
-    with open(path, "wb") as fh:
+    _check(path, json.loads(text), arrays)  # what read_policy will see
+    with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
 
 
 def read_policy(path: str | os.PathLike) -> tuple[dict[str, Any], dict, tuple | None]:
-    """(description, Flax params ``{"params": {...}}``, (mean, std) or None). Never runs code."""
+    """(description, Flax params ``{"params": {...}}``, (mean, std) or None). Never runs code.
+
+    A missing or unopenable file raises the OSError of opening it; anything wrong with the
+    file (damage, marker, version, a description field's type or value, an array's dtype,
+    shape or values) raises PolicyFormatError naming the file and what was expected."""
     arrays = read_arrays(path, PolicyFormatError, "policy")
     if "description_json" not in arrays:
         raise PolicyFormatError(f"{path}: not a policy file (no description_json)")
+    text = arrays["description_json"]
+    if text.shape != () or text.dtype.kind != "U":
+        raise PolicyFormatError(f"{path}: array description_json is {text.dtype} of shape "
+                                f"{text.shape}, expected a single JSON string")
     try:
-        desc = json.loads(arrays["description_json"].item())
-    except (json.JSONDecodeError, ValueError) as err:
+        desc = json.loads(text.item())
+    except (ValueError, RecursionError) as err:
         raise PolicyFormatError(f"{path}: description is not valid JSON ({err})") from err
     if not isinstance(desc, dict) or desc.get("format") != FORMAT_NAME:
         raise PolicyFormatError(f"{path}: not a policy file (no '{FORMAT_NAME}' marker)")
-    if desc.get("format_version") != FORMAT_VERSION:
-        raise PolicyFormatError(f"{path}: policy format version {desc.get('format_version')}, "
+    version = desc.get("format_version")
+    if not _is_int(version) or version != FORMAT_VERSION:
+        raise PolicyFormatError(f"{path}: policy format version {version!r}, "
                                 f"this library reads version {FORMAT_VERSION}")
     _check(path, desc, arrays)
     inner = {f"hidden_{i}": {leaf: arrays[f"params/hidden_{i}/{leaf}"] for leaf in ("kernel", "bias")}
@@ -74,18 +95,54 @@ def read_policy(path: str | os.PathLike) -> tuple[dict[str, Any], dict, tuple | 
     return desc, {"params": inner}, normalizer
 
 
+def _is_int(value) -> bool:
+    """A JSON integer: int, not bool (nor a float such as 3.0, nor a string)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _check(path, desc, arrays) -> None:
+    """The description's fields (types and values) and the arrays they imply."""
+
+    def fail(what):
+        raise PolicyFormatError(f"{path}: {what}")
+
     needed = ("hidden_layer_sizes", "activation", "obs_size", "action_size", "action_scale",
               "num_layers", "normalizer")
     missing = [k for k in needed if k not in desc]
     if missing:
-        raise PolicyFormatError(f"{path}: description lacks {missing}")
-    if desc["activation"] not in ACTIVATIONS:
-        raise PolicyFormatError(f"{path}: unknown activation {desc['activation']!r}")
-    sizes = [int(desc["obs_size"]), *map(int, desc["hidden_layer_sizes"]), 2 * int(desc["action_size"])]
+        fail(f"description lacks {missing}")
+    for key in ("obs_size", "action_size", "num_layers"):
+        if not _is_int(desc[key]) or desc[key] < 1:
+            fail(f"description field {key} is {desc[key]!r}, expected an integer >= 1")
+    hidden = desc["hidden_layer_sizes"]
+    if not isinstance(hidden, list) or not all(_is_int(h) and h >= 1 for h in hidden):
+        fail(f"description field hidden_layer_sizes is {hidden!r}, expected a list of integers >= 1")
+    activation = desc["activation"]
+    if not isinstance(activation, str) or activation not in ACTIVATIONS:
+        fail(f"description field activation is {activation!r}, expected one of {sorted(ACTIVATIONS)}")
+    if not isinstance(desc["normalizer"], bool):
+        fail(f"description field normalizer is {desc['normalizer']!r}, expected true or false")
+    if desc.get("distribution", _DISTRIBUTION) != _DISTRIBUTION:
+        fail(f"description field distribution is {desc['distribution']!r}, expected "
+             f"{_DISTRIBUTION!r} (the deterministic action is action_scale · tanh(mean))")
+    scale = desc["action_scale"]
+    if isinstance(scale, list):
+        if len(scale) != desc["action_size"]:
+            fail(f"{len(scale)} action scales for {desc['action_size']} actions")
+    elif not _is_number(scale):
+        fail(f"description field action_scale is {scale!r}: action_scale must be a number or a "
+             f"list of numbers")
+    values = scale if isinstance(scale, list) else [scale]
+    if not all(_is_number(v) and np.isfinite(v) and v > 0 for v in values):
+        fail(f"description field action_scale is {scale!r}: action_scale must be finite and positive")
+    sizes = [desc["obs_size"], *hidden, 2 * desc["action_size"]]
     if desc["num_layers"] != len(sizes) - 1:
-        raise PolicyFormatError(f"{path}: {desc['num_layers']} layers, the description implies "
-                                f"{len(sizes) - 1}")
+        fail(f"description field num_layers is {desc['num_layers']}, the layer sizes {sizes} "
+             f"(obs_size, hidden_layer_sizes, 2 · action_size) imply {len(sizes) - 1}")
     expected = {}
     for i in range(len(sizes) - 1):
         expected[f"params/hidden_{i}/kernel"] = (sizes[i], sizes[i + 1])
@@ -94,24 +151,14 @@ def _check(path, desc, arrays) -> None:
         expected["normalizer/mean"] = expected["normalizer/std"] = (sizes[0],)
     for name, shape in expected.items():
         if name not in arrays:
-            raise PolicyFormatError(f"{path}: missing array {name}")
+            fail(f"missing array {name}")
         a = arrays[name]
-        if a.shape != shape or a.dtype.kind != "f":
-            raise PolicyFormatError(f"{path}: array {name} is {a.dtype}{a.shape}, expected float{shape}")
+        if a.shape != shape or a.dtype != np.float32:
+            fail(f"array {name} is {a.dtype}{a.shape}, expected float32{shape}")
         if not np.all(np.isfinite(a)):
-            raise PolicyFormatError(f"{path}: array {name} has NaN or inf")
-    scale = desc["action_scale"]
-    if isinstance(scale, list):
-        if len(scale) != int(desc["action_size"]):
-            raise PolicyFormatError(f"{path}: {len(scale)} action scales for {desc['action_size']} actions")
-    elif isinstance(scale, bool) or not isinstance(scale, (int, float)):
-        raise PolicyFormatError(f"{path}: action_scale must be a number or a list of numbers")
-    values = scale if isinstance(scale, list) else [scale]
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0
-               for v in values):
-        raise PolicyFormatError(f"{path}: action_scale must be finite and positive")
+            fail(f"array {name} has NaN or inf")
     if desc["normalizer"] and not np.all(arrays["normalizer/std"] > 0):
-        raise PolicyFormatError(f"{path}: normalizer/std must be positive")
+        fail("array normalizer/std must be positive")
 
 
 def policy_from_file(path: str | os.PathLike) -> tuple[Callable[[jax.Array], jax.Array], dict]:
