@@ -739,10 +739,10 @@ def _read(path, *, tree: bool) -> tuple[dict[str, np.ndarray] | None, int | None
     try:
         metadata = json.loads(text)
     except (ValueError, RecursionError) as err:
-        raise FlatTreeFormatError(f"{path}: array metadata_json is not valid JSON ({err})") from err
+        raise FlatTreeFormatError(f"{path}: array metadata_json: not valid JSON ({err})") from err
     if not isinstance(metadata, dict):
-        raise FlatTreeFormatError(f"{path}: array metadata_json holds a {type(metadata).__name__}, "
-                                  f"expected a JSON object")
+        raise FlatTreeFormatError(f"{path}: array metadata_json: a JSON {type(metadata).__name__}, "
+                                  f"expected a JSON object (a dict)")
     if not tree:
         return None, None, metadata
     max_depth = _scalar(contents, "max_depth", "iu", "integer", source)
