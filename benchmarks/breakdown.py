@@ -42,7 +42,7 @@ import numpy as np
 from benchmarks.compare import application
 from benchmarks.provenance import library_info, load_average
 from lmtcfe_jax import explain
-from lmtcfe_jax.explain import auto_state_chunk
+from lmtcfe_jax.options import auto_state_chunk
 from lmtcfe_jax.problem import Constraints, Weights, feasible_box, leaf_problem, lower_bounds, refined_lower_bound
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, solve_leaf
 

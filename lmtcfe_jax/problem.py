@@ -31,8 +31,8 @@ import jax.numpy as jnp
 from lmtcfe_jax.tree import FlatTree
 
 CHANGE_TOLERANCE = 1e-6  # in feature scales
-# Target-mode bounds: the projection bound costs m^2 per leaf; above this m it cost more
-# than it saved (scaling.py, 256 leaves, target: m = 16 24.3k states/s without, 10.7k with).
+# Target-mode bounds: the projection bound costs m^2 per leaf; above this m it costs more
+# than it saves (docs/performance.md).
 MAX_PROJECTED_DIM = 12
 
 
@@ -168,9 +168,8 @@ def lower_bounds(x: jax.Array, r: jax.Array, lower: jax.Array, upper: jax.Array,
     is at least its minimum over that interval; and for a unit vector u, sum_i v_i e_i^2
     >= (u . V^1/2 e)^2, so J is at least the exact minimum of the one-output problem in
     that direction (:func:`single_output_move`), taken along V^1/2 e at the box point
-    nearest x (exact with one output and no L0; on the docking tree this cut the leaves
-    left open from 44 to 6 per state, and each output's axis as well, to 5, for 2.6x the
-    cost). Contrast (q < 0): |e_i| <= a_i +
+    nearest x (exact with one output and no L0), and along each output's axis as well.
+    Contrast (q < 0): |e_i| <= a_i +
     sum_j |C_ij| t_j <= M_i (a_i = |e_i| at the nearest point), so e_i^2 <= M_i (a_i +
     |C_i| t), a bound linear in t that is minimised coordinate by coordinate.
     """
@@ -233,7 +232,7 @@ def _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts):
         e_u, c_u = jnp.sum(u * e0, axis=-2), jnp.sum(u[..., :, None, :] * scaled, axis=-3)
     else:
         # Left unbroadcast: XLA would hoist a per-state copy of the leaves' coefficients
-        # out of explain's chunk loop and read it back per chunk (pendulum: 7% slower).
+        # out of explain's chunk loop and read it back per chunk.
         e_u, c_u = e0[..., 0, :], scaled[..., 0, :, :]
     moved_l0 = wts.sparsity * jnp.sum(moved, axis=-2)                      # the L0 of reaching the box
     return (_one_output_minimum(e_u, c_u, d_lower, d_upper, wts) + moved_l0) * (1 - 1e-6)
@@ -250,13 +249,12 @@ def _one_output_minimum(e_u, c_u, d_lower, d_upper, wts):
 
 def refined_lower_bound(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:
     """Target mode, no output bounds, no L0: a lower bound on J in one leaf (unbatched),
-    usually far tighter than :func:`lower_bounds`' and about a sixth of a leaf solve.
+    usually far tighter than :func:`lower_bounds`' and a fraction of a leaf solve's cost.
 
     The one-output bound of :func:`lower_bounds` holds along any unit u; at the optimum's
     residual direction it is the optimum itself. So u is taken as V^1/2 e after ``sweeps``
-    sweeps of exact coordinate descent on the leaf problem from the box point nearest x
-    (docking tree: 8 sweeps left 2.8 leaves open per state where the nearest point's
-    residual left 6.5), shrunk by a relative 1e-6 like that bound: ()."""
+    sweeps of exact coordinate descent on the leaf problem from the box point nearest x,
+    shrunk by a relative 1e-6 like that bound: ()."""
     m = p.x.shape[0]
     d_lower, d_upper = p.lower - p.x, p.upper - p.x
     root_v = jnp.sqrt(wts.output)

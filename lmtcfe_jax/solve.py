@@ -27,9 +27,9 @@ import numpy as np
 from lmtcfe_jax.problem import LeafProblem, Weights, objective, single_output_move
 
 
-# Refinement steps of the active set's free-block solve against the exact system. The
-# docking tree's free blocks reach condition numbers of 2e6; in float32 one step left leaf
-# optima up to 1.5e-3 (relative) above the float64 optimum, three cut that 10-100x.
+# Refinement steps of the active set's free-block solve against the exact system: free
+# blocks can be ill-conditioned (condition numbers near 1e6 in float32), and each step
+# brings the solution back towards the exact one (docs/performance.md).
 KKT_REFINEMENTS = 3
 
 
@@ -39,17 +39,17 @@ class SolverOptions(NamedTuple):
     max_enumeration_dim: int = 6   # enumerate 3^m vertices up to this m
     search_sweeps: int = 4         # coordinate sweeps of vertex_search
     # Proximal-gradient steps (per multiplier round with output bounds). In target mode they
-    # warm-start the active-set method; with 20, docking-size leaves at beta = 10 ran out
-    # of active-set steps on 2% of states (J up to 5e-4 above SLSQP's); 100 matched it.
+    # warm-start the active-set method, which needs a start near its final active set to
+    # finish within its step cap (docs/performance.md).
     iterations: int = 100
     lagrangian_rounds: int = 3     # augmented-Lagrangian multiplier updates (output bounds)
     projection_cycles: int = 200   # Dykstra cycles onto box and output bounds
     max_polytope_points: int = 4096  # vertex candidates per leaf, contrast with output bounds
-    # Exact active-set steps after proximal gradient (target). With 16, one of the docking
-    # tree's 7,284 open leaf problems stopped 9% above its optimum; 24 (and 32) reached it.
+    # Exact active-set steps after proximal gradient (target): the cap, for lanes that
+    # cycle or start far from their active set (docs/performance.md).
     active_set_iterations: int = 24
     max_subset_dim: int = 4        # target mode with L0: enumerate supports up to this m
-    projected_iterations: int = 20  # steps with a feasibility projection (200 gave the same J)
+    projected_iterations: int = 20  # steps with a feasibility projection
     # Target mode with several outputs: coordinate-descent sweeps of the refined bound that
     # open leaves get before they are solved (0: none; see problem.refined_lower_bound).
     refine_sweeps: int = 8

@@ -542,13 +542,13 @@ def test_active_set_reaches_the_float64_optimum_of_ill_conditioned_leaves(leaf):
 def test_lowest_picks_top_ks_column():
     """The exact path's leaf choice for k = 1 equals top_k's: the first of equal lowest
     bounds, column 0 where every bound is +inf."""
-    from lmtcfe_jax.explain import _lowest
+    from lmtcfe_jax.branch_and_bound import lowest
     rng = np.random.default_rng(0)
     bound = rng.integers(0, 4, size=(64, 9)).astype(np.float32)   # many ties
     bound[rng.random(bound.shape) < 0.3] = np.inf
     bound[5] = np.inf
     want = np.asarray(jax.lax.top_k(-jnp.asarray(bound), 1)[1])
-    np.testing.assert_array_equal(np.asarray(_lowest(jnp.asarray(bound))), want)
+    np.testing.assert_array_equal(np.asarray(lowest(jnp.asarray(bound))), want)
     assert want[5, 0] == 0
 
 

@@ -1,0 +1,47 @@
+"""Running a per-row function over a batch in fixed-size chunks (static shapes, bounded
+memory)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def pad_rows(a, pad: int):
+    """``a`` with its last row repeated ``pad`` times (padding rows are copies of a real
+    row, so they never hold values a real row could not)."""
+    return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0) if pad else a
+
+
+def map_chunks(fn, args, chunk: int):
+    """fn over the leading axis of ``args`` in chunks of ``chunk`` rows (padded),
+    sequentially; the outputs cut back to the batch."""
+    B = args[0].shape[0]
+    num = -(-B // chunk)
+    pad = num * chunk - B
+    padded = [pad_rows(a, pad).reshape((num, chunk) + a.shape[1:]) for a in args]
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(padded))
+    return jax.tree_util.tree_map(lambda a: a.reshape((num * chunk,) + a.shape[2:])[:B], out)
+
+
+def map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
+    """fn(*inputs, *outputs) -> outputs on the rows where ``selected`` (B,), gathered into
+    chunks of ``chunk`` rows so the work follows how many are selected; the other rows
+    keep ``outputs``."""
+    B = selected.shape[0]
+    order = jnp.argsort(~selected, stable=True)                     # the selected rows first
+    num = -(-B // chunk)
+    pad = num * chunk - B
+    gather = lambda a: pad_rows(a[order], pad).reshape((num, chunk) + a.shape[1:])
+    ins, outs = [gather(a) for a in inputs], [gather(a) for a in outputs]
+    count = -(-jnp.sum(selected) // chunk)
+
+    def body(state):
+        i, outs = state
+        take = lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
+        new = fn(*[take(a) for a in ins], *[take(a) for a in outs])
+        return i + 1, [jax.lax.dynamic_update_index_in_dim(a, b, i, 0) for a, b in zip(outs, new)]
+
+    _, outs = jax.lax.while_loop(lambda state: state[0] < count, body, (jnp.int32(0), outs))
+    back = jnp.argsort(order)
+    return tuple(a.reshape((num * chunk,) + a.shape[2:])[:B][back] for a in outs)

@@ -1,0 +1,207 @@
+"""Branch and bound over the candidate leaves of a chunk of states: each state's leaves
+are opened in order of their lower bound on J and solved exactly until no remaining leaf's
+bound is below the state's k-th best J, so the result equals solving every candidate."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from lmtcfe_jax.options import ExplainOptions
+from lmtcfe_jax.ordering import box_distance, tree_order_key
+from lmtcfe_jax.problem import LeafProblem, feasible_box, leaf_problem, lower_bounds, objective, refined_lower_bound
+from lmtcfe_jax.solve import output_bounds_met, solve_leaf
+
+FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most this
+# Refined bounds: pairs refined per step, in solve slots (refining one costs a fraction of
+# solving it).
+REFINE_SLOTS = 4
+
+
+def candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
+    """(B, K) leaves to search per state, nearest first by the chosen ordering."""
+    L = tree.num_leaves
+    if num_candidates == L:
+        return jnp.broadcast_to(jnp.arange(L, dtype=jnp.int32), (x.shape[0], L))
+    if ordering == "tree":
+        key = jnp.where(tree.leaf_mask[None, :], tree_order_key(tree, state_leaf),
+                        jnp.iinfo(jnp.int32).max)
+    else:
+        boxes = jax.vmap(lambda l, xi: feasible_box(tree, l, xi, cons), (0, None))
+        lower, upper, ok = jax.vmap(lambda xi: boxes(jnp.arange(L), xi))(x)
+        key = jnp.where(ok, box_distance(x, lower, upper, wts.feature), jnp.inf)
+    # top_k keeps the lower index first among equal keys.
+    _, idx = jax.lax.top_k(-key.astype(jnp.float32), num_candidates)
+    return idx.astype(jnp.int32)
+
+
+def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, options: ExplainOptions):
+    """Branch and bound over the candidate leaves of S states at once.
+
+    A state's leaf is open while unsolved with a lower bound on J below the state's k-th
+    best J (and, in contrast mode, below J(x) in its own leaf, ``j_self``). Each step solves
+    S * ``leaf_chunk`` open (state, leaf) pairs, each state's in order of bound, dealt
+    round-robin over the states with open leaves (up to 4 * ``leaf_chunk`` each), so a state
+    with many open leaves takes the slots others no longer need. Where the options use
+    refined bounds (:meth:`ExplainOptions.uses_refined_bounds`), a state's leaves beyond its
+    ``leaf_chunk`` lowest bounds are solved only once their bound is refined (dealt the same
+    way, REFINE_SLOTS times as many per step) and still open. Where the bounds are exact
+    (:meth:`ExplainOptions.uses_exact_bounds`) the k lowest are solved and nothing else.
+    The result equals solving every candidate.
+
+    x: (S, m), r: (S, n) reference output (contrast) or target, state_leaf, j_self: (S,).
+    Returns x_cf (S, k, m), leaf (S, k), J (S, k), whether any leaf is feasible (S,).
+    """
+    num_explanations, num_candidates, ordering = options.num_explanations, options.num_candidates, options.ordering
+    leaf_chunk, solver, contrast = options.leaf_chunk, options.solver, options.contrast
+    output_bounded, sparse, feasibility = options.output_bounded, options.sparse, options.feasibility
+    S, m = x.shape
+    cand = candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)  # (S, K)
+    K = cand.shape[1]
+    k = num_explanations
+    slots = S * min(leaf_chunk, K)
+    depth = min(K, 4 * leaf_chunk)    # the most leaves one state takes in a step
+    boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
+    lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
+    if feasibility is not None:
+        lower, upper = feasibility.tighten(lower, upper)
+        feasible = feasible & jnp.all(lower <= upper, axis=-1)
+    if K == tree.num_leaves:  # all leaves, in order: no per-state copies
+        coef, intercept = tree.coef, tree.intercept
+    else:
+        coef, intercept = tree.coef[cand], tree.intercept[cand]
+    bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
+    # In contrast mode nothing at or above J(x) counts.
+    ceiling = jnp.where(contrast, j_self, jnp.inf)
+    problem = jax.vmap(leaf_problem, (None, 0, 0, 0, None))
+    solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
+                                  output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
+    solve = jax.vmap(solve_one, (0, None, 0))
+    objectives = jax.vmap(objective, (0, 0, None))
+    if options.uses_exact_bounds(r.shape[1], m):
+        # Each bound is its leaf's optimum (shrunk by 1e-6): no search, solve the k best.
+        position = lowest(bound) if k == 1 else jax.lax.top_k(-bound, k)[1]   # (S, k)
+        owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
+        leaves = cand[owner, position]
+        sub = problem(tree, leaves, x[owner], r[owner], cons)
+        x_new = solve(sub, wts, curvature[leaves])
+        j = objectives(sub, x_new, wts)
+        ok = sub.feasible & jnp.isfinite(bound[owner, position]) & usable_points(sub, x_new, x[owner], wts, contrast, None)
+        neg, top = jax.lax.top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
+        best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
+        return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
+                jnp.isfinite(jnp.min(bound, axis=1)))
+    state_ids = jnp.arange(S)
+    never = jnp.iinfo(jnp.int32).max
+
+    def threshold(best_j):
+        return jnp.minimum(best_j[:, k - 1], ceiling)
+
+    def deal(eligible, best_j, count, per_state):
+        """Up to ``count`` open pairs among ``eligible`` (S, K) bounds (+inf: not eligible),
+        each state's in order of bound, dealt round-robin: every state's first open leaf,
+        then every state's second, ... (at most ``per_state`` each). The (owner, position)
+        pairs are distinct, picked or not. Returns picked, owner, offset (its rank among the
+        state's), position (its column in cand)."""
+        neg_bound, nearest = jax.lax.top_k(-eligible, per_state)          # (S, per_state), by bound
+        open_count = jnp.sum(-neg_bound < threshold(best_j)[:, None], axis=1)
+        offsets = jnp.arange(per_state)
+        key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None], never)
+        neg_key, flat = jax.lax.top_k(-key.reshape(-1), count)
+        owner, offset = flat // per_state, flat % per_state
+        return neg_key > -never, owner, offset, nearest[owner, offset]
+
+    def solve_step(remaining, best_j, best_x, best_leaf, eligible):
+        picked, owner, offset, position = deal(eligible, best_j, slots, depth)
+        leaves = cand[owner, position]
+        sub = tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
+        x_new = solve(sub, wts, curvature[leaves])
+        usable = usable_points(sub, x_new, x[owner], wts, contrast, feasibility)
+        x_new = jnp.where(usable[:, None], x_new, sub.x)
+        j = objectives(sub, x_new, wts)
+        ok = picked & sub.feasible & jnp.isfinite(remaining[owner, position]) & usable & (j < ceiling[owner])
+        j = jnp.where(ok, j, jnp.inf)
+        # Each state's new solutions, merged with its k best.
+        new_j = jnp.full((S, depth), jnp.inf).at[owner, offset].min(j)
+        new_x = jnp.zeros((S, depth, m), x.dtype).at[owner, offset].set(x_new)
+        new_leaf = jnp.full((S, depth), -1, jnp.int32).at[owner, offset].set(leaves)
+        neg, top = jax.lax.top_k(-jnp.concatenate([best_j, new_j], axis=1), k)
+        best_x = jnp.take_along_axis(jnp.concatenate([best_x, new_x], axis=1), top[..., None], axis=1)
+        best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, new_leaf], axis=1), top, axis=1)
+        # Unpicked pairs keep their bound.
+        remaining = remaining.at[owner, position].set(jnp.where(picked, jnp.inf, remaining[owner, position]))
+        return remaining, -neg, best_x, best_leaf
+
+    def is_open(bounds, best_j):
+        return jnp.any(bounds < threshold(best_j)[:, None])
+
+    init = (bound, jnp.full((S, k), jnp.inf), jnp.zeros((S, k, m), x.dtype), jnp.full((S, k), -1, jnp.int32))
+    if not options.uses_refined_bounds(r.shape[1], m):
+        _, best_j, best_x, best_leaf = jax.lax.while_loop(
+            lambda carry: is_open(carry[0], carry[1]), lambda carry: solve_step(*carry, carry[0]), init)
+        return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+    # Each step solves open leaves whose bound is refined (to begin with, each state's
+    # leaf_chunk lowest bounds: those are solved first whatever their refined bound), then
+    # refines up to REFINE_SLOTS times the solve slots of the open leaves not yet refined.
+    refine_bound = jax.vmap(refined_lower_bound, (0, None, None))
+    refine_depth = min(K, REFINE_SLOTS * depth)
+
+    def refine_step(remaining, unrefined, best_j, waiting):
+        picked, owner, _, position = deal(waiting, best_j, min(REFINE_SLOTS * slots, S * refine_depth), refine_depth)
+        sub = problem(tree, cand[owner, position], x[owner], r[owner], cons)
+        old = remaining[owner, position]
+        tighter = jnp.where(picked, jnp.maximum(old, refine_bound(sub, wts, solver.refine_sweeps)), old)
+        return (remaining.at[owner, position].set(tighter),
+                unrefined.at[owner, position].set(unrefined[owner, position] & ~picked))
+
+    def body(carry):
+        remaining, unrefined, best_j, best_x, best_leaf = carry
+        ready = jnp.where(unrefined, jnp.inf, remaining)
+        remaining, best_j, best_x, best_leaf = jax.lax.cond(
+            is_open(ready, best_j), solve_step, lambda *a: a[:4], remaining, best_j, best_x, best_leaf, ready)
+        waiting = jnp.where(unrefined, remaining, jnp.inf)
+        remaining, unrefined = jax.lax.cond(is_open(waiting, best_j), refine_step, lambda a, b, *_: (a, b),
+                                            remaining, unrefined, best_j, waiting)
+        return remaining, unrefined, best_j, best_x, best_leaf
+
+    _, first = jax.lax.top_k(-bound, min(leaf_chunk, K))
+    unrefined = jnp.ones_like(feasible).at[state_ids[:, None], first].set(False)
+    _, _, best_j, best_x, best_leaf = jax.lax.while_loop(
+        lambda carry: is_open(carry[0], carry[2]), body, (init[0], unrefined) + init[1:])
+    return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+
+def lowest(bound: jax.Array) -> jax.Array:
+    """Column of each row's lowest value, the first among equals (top_k's choice): (S, K)
+    -> (S, 1). A min and a masked index min, which XLA on CPU runs faster than top_k or
+    argmin (a two-operand reduction)."""
+    columns = jnp.arange(bound.shape[1])
+    first = jnp.min(jnp.where(bound == jnp.min(bound, axis=1, keepdims=True), columns, bound.shape[1] - 1), axis=1)
+    return first[:, None]
+
+
+def tightened(sub: LeafProblem, feasibility) -> LeafProblem:
+    """Leaf problems with their boxes tightened to the feasibility set's bounding box."""
+    if feasibility is None:
+        return sub
+    lower, upper = feasibility.tighten(sub.lower, sub.upper)
+    return sub._replace(lower=lower, upper=upper,
+                        feasible=sub.feasible & jnp.all(lower <= upper, axis=-1))
+
+
+def usable_points(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
+    """Solver points x_new (..., m) of the states x (..., m) that meet the output bounds and
+    the feasibility projection and, in contrast mode, change a feature: (...) bool."""
+    e = sub.e0 + jnp.einsum("...nm,...m->...n", sub.coef, x_new - sub.x)
+    met = output_bounds_met
+    for _ in range(x_new.ndim - 1):
+        met = jax.vmap(met, (0, None, 0))
+    ok = met(sub, wts, e) & jnp.all(jnp.isfinite(x_new), axis=-1)
+    if feasibility is not None:
+        ok = ok & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
+    if contrast:
+        ok = ok & jnp.any(jnp.abs(x_new - x) > wts.change_tol, axis=-1)
+    return ok

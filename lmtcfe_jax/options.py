@@ -1,0 +1,68 @@
+"""ExplainOptions: the static settings of one explain() program (hashable, so one object
+is the static part of the jit)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import numpy as np
+
+from lmtcfe_jax.problem import MAX_PROJECTED_DIM
+from lmtcfe_jax.solve import SolverOptions
+
+MODES = ("contrast", "target")
+ORDERINGS = ("tree", "box")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExplainOptions:
+    """What the compiled program depends on besides the arrays; see :func:`lmtcfe_jax.explain`
+    for each setting's meaning."""
+
+    mode: str
+    black_box: Callable | None
+    output_bounded: bool
+    sparse: bool
+    feasibility: Any
+    num_explanations: int
+    num_candidates: int
+    ordering: str
+    target_tolerance: float
+    correction_rounds: int
+    target_rounds: int
+    state_chunk: int
+    leaf_chunk: int
+    solver: SolverOptions
+
+    @property
+    def contrast(self) -> bool:
+        return self.mode == "contrast"
+
+    def uses_exact_bounds(self, num_outputs: int, num_features: int) -> bool:
+        """Whether :func:`lmtcfe_jax.problem.lower_bounds` gives each leaf's optimum itself
+        (target mode, one output, no L0, output bounds or feasibility projection): then one
+        solve per explanation, no branch and bound."""
+        return (not self.contrast and num_outputs == 1 and num_features <= MAX_PROJECTED_DIM
+                and not self.output_bounded and not self.sparse and self.feasibility is None)
+
+    def uses_refined_bounds(self, num_outputs: int, num_features: int) -> bool:
+        """Whether the branch and bound refines open leaves' bounds with
+        :func:`lmtcfe_jax.problem.refined_lower_bound` before solving them: target mode with
+        several outputs, no output bounds, L0 or feasibility projection, m up to the
+        projection bound's limit."""
+        return (self.solver.refine_sweeps > 0 and not self.contrast and num_outputs > 1
+                and num_features <= MAX_PROJECTED_DIM and not self.output_bounded and not self.sparse
+                and self.feasibility is None)
+
+
+def auto_state_chunk(num_leaves: int, num_features: int) -> int:
+    """``state_chunk="auto"``: about 2^20 / (leaves * m^2) states per chunk, a power of two
+    in 32..256, so that a chunk's bound pass stays near cache size."""
+    return int(np.clip(2 ** np.floor(np.log2(2 ** 20 / (num_leaves * max(num_features, 2) ** 2))), 32, 256))
+
+
+def auto_leaf_chunk(mode: str, num_outputs: int, sparsity: float, output_bounded: bool) -> int:
+    """``leaf_chunk="auto"``: 1 where the bounds are exact or nearly so (target mode, one
+    output, no L0, no output bounds: one solve usually ends a state's search), else 2."""
+    return 1 if (mode == "target" and num_outputs == 1 and sparsity == 0 and not output_bounded) else 2

@@ -1,0 +1,170 @@
+"""Checking explain()'s inputs, before any work: each bad argument a named error. Returns
+the arrays of the problem and its static :class:`ExplainOptions`."""
+
+from __future__ import annotations
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lmtcfe_jax.options import MODES, ORDERINGS, ExplainOptions, auto_leaf_chunk, auto_state_chunk
+from lmtcfe_jax.problem import Constraints
+from lmtcfe_jax.solve import SolverOptions
+from lmtcfe_jax.tree import FlatTree
+
+
+def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, candidates, ordering,
+                   input_bounds, output_bounds, immutable, feature_scale, output_scale, alpha, beta,
+                   sparsity, feasibility, target_tolerance, correction_rounds, target_rounds,
+                   state_chunk, leaf_chunk, solver: SolverOptions) -> tuple[tuple, ExplainOptions]:
+    """explain()'s arguments checked and converted: the traced arguments ``(tree, states
+    (B, m), target (B, n) or None, constraints, feature_scale (m,), output_scale (n,),
+    quadratic weight, sparsity)`` (float32) and the static options. Raises TypeError or
+    ValueError naming the argument."""
+    if not isinstance(tree, FlatTree):
+        raise TypeError(f"expected tree to be a FlatTree, got {type(tree).__name__}")
+    m, n, L = tree.num_features, tree.num_outputs, tree.num_leaves
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}, expected one of {MODES}")
+    if ordering not in ORDERINGS:
+        raise ValueError(f"unknown ordering {ordering!r}, expected one of {ORDERINGS}")
+    states = _as_float_array("states", states)
+    if states.ndim != 2 or states.shape[1] != m:
+        raise ValueError(f"expected states of shape (B, {m}), got {states.shape}")
+    if states.shape[0] == 0:
+        raise ValueError("expected at least one state, got an empty batch")
+    B = states.shape[0]
+    if candidates == "all":
+        num_candidates = L
+    elif isinstance(candidates, (int, np.integer)) and not isinstance(candidates, bool) and candidates >= 1:
+        num_candidates = min(int(candidates), L)
+    else:
+        raise ValueError(f"expected candidates to be 'all' or a positive int, got {candidates!r}")
+    if not (isinstance(num_explanations, (int, np.integer)) and 1 <= num_explanations <= num_candidates):
+        raise ValueError(f"expected num_explanations in 1..{num_candidates} (the candidate leaves), got {num_explanations!r}")
+    for name, value in (("alpha", alpha), ("beta", beta), ("sparsity", sparsity),
+                        ("target_tolerance", target_tolerance)):
+        if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
+            raise ValueError(f"expected {name} to be a finite number >= 0, got {value!r}")
+    if mode == "target":
+        if target is None:
+            raise ValueError(f"target mode needs a target of shape ({n},) or ({B}, {n})")
+        target = _as_float_array("target", target)
+        if target.shape == (n,):
+            target = _array_module(target).broadcast_to(target, (B, n))
+        if target.shape != (B, n):
+            raise ValueError(f"expected target of shape ({n},) or ({B}, {n}), got {target.shape}")
+    elif target is not None:
+        raise ValueError("target is only used in target mode; pass mode='target'")
+    if feasibility is not None and not all(hasattr(feasibility, a) for a in ("project", "residual", "tighten")):
+        raise TypeError(f"expected feasibility to have project(), residual() and tighten(), got {type(feasibility).__name__}")
+    if black_box is not None and not callable(black_box):
+        raise TypeError(f"expected black_box to be a callable (B, m) -> (B, n), got {type(black_box).__name__}")
+    correction_rounds = _count("correction_rounds", correction_rounds)
+    if correction_rounds and black_box is None:
+        raise ValueError("correction_rounds corrects the surrogate with the black box: pass black_box")
+    target_rounds = _count("target_rounds", target_rounds)
+    if target_rounds and (mode != "target" or black_box is None):
+        raise ValueError("target_rounds moves counterfactuals to the black box's target: "
+                         "pass mode='target' and black_box")
+
+    in_lower, in_upper = _bounds("input_bounds", input_bounds, m, tree.data_lower, tree.data_upper)
+    if mode == "contrast" and is_concrete(in_lower) and not (
+            np.all(np.isfinite(in_lower)) and np.all(np.isfinite(in_upper))):
+        raise ValueError("contrast mode maximises the output change, so it needs finite input_bounds")
+    out_lower, out_upper = _bounds("output_bounds", output_bounds, n,
+                                   np.full(n, -np.inf, np.float32), np.full(n, np.inf, np.float32))
+    constraints = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m))
+    f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
+    o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
+    if state_chunk == "auto":
+        state_chunk = auto_state_chunk(L, m)
+    if leaf_chunk == "auto":
+        leaf_chunk = auto_leaf_chunk(mode, n, sparsity, output_bounds is not None)
+    for name, value in (("state_chunk", state_chunk), ("leaf_chunk", leaf_chunk)):
+        if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"expected {name} to be 'auto' or an int >= 1, got {value!r}")
+    options = ExplainOptions(
+        mode=mode, black_box=black_box, output_bounded=output_bounds is not None, sparse=sparsity > 0,
+        feasibility=feasibility, num_explanations=int(num_explanations), num_candidates=num_candidates,
+        ordering=ordering, target_tolerance=float(target_tolerance), correction_rounds=correction_rounds,
+        target_rounds=target_rounds, state_chunk=max(1, min(int(state_chunk), B)), leaf_chunk=int(leaf_chunk),
+        solver=solver)
+    quadratic = np.float32(-alpha if mode == "contrast" else beta)
+    return (tree, states, target, constraints, f_scale, o_scale, quadratic, np.float32(sparsity)), options
+
+
+def is_concrete(a) -> bool:
+    """Whether ``a`` is a value, not a tracer (checks on values run only on concrete inputs)."""
+    return not isinstance(a, jax.core.Tracer)
+
+
+def _count(name, value) -> int:
+    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0):
+        raise ValueError(f"expected {name} to be an int >= 0, got {value!r}")
+    return int(value)
+
+
+def _as_float_array(name, a):
+    if isinstance(a, jax.core.Tracer):
+        if not jnp.issubdtype(a.dtype, jnp.floating):
+            raise TypeError(f"expected {name} to be a float array, got dtype {a.dtype}")
+        return a.astype(jnp.float32)
+    arr = np.asarray(a)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"expected {name} to be a numeric array, got dtype {arr.dtype}")
+    return arr.astype(np.float32, copy=False)
+
+
+def _array_module(a):
+    """jax.numpy for traced arrays, NumPy for concrete ones: explain() prepares concrete
+    inputs on the host, where each small jax.numpy call would cost a dispatch."""
+    return jnp if isinstance(a, jax.core.Tracer) else np
+
+
+def _bounds(name, bounds, size, default_lower, default_upper):
+    if bounds is None:
+        return default_lower, default_upper  # the tree's, float32
+    if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
+        raise ValueError(f"expected {name} as a pair (lower ({size},), upper ({size},))")
+    lower, upper = (_as_float_array(name, b) for b in bounds)
+    if lower.shape == ():
+        lower = _array_module(lower).full(size, lower)
+    if upper.shape == ():
+        upper = _array_module(upper).full(size, upper)
+    if lower.shape != (size,) or upper.shape != (size,):
+        raise ValueError(f"expected {name} lower and upper of shape ({size},), got {lower.shape} and {upper.shape}")
+    if is_concrete(lower) and is_concrete(upper):
+        lo, hi = np.asarray(lower), np.asarray(upper)
+        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+            raise ValueError(f"{name} contain NaN")
+        if np.any(lo > hi):
+            raise ValueError(f"{name}: lower exceeds upper at index {np.flatnonzero(lo > hi).tolist()}")
+    return lower, upper
+
+
+def _scale(name, scale, size, default):
+    if scale is None:
+        return default
+    scale = _as_float_array(name, scale)
+    if scale.shape != (size,):
+        raise ValueError(f"expected {name} of shape ({size},), got {scale.shape}")
+    if is_concrete(scale) and not np.all(np.isfinite(scale) & (np.asarray(scale) > 0)):
+        raise ValueError(f"expected {name} to be positive and finite, got {np.asarray(scale)}")
+    return scale
+
+
+def _immutable_mask(immutable, m) -> np.ndarray:
+    if immutable is None:
+        return np.zeros(m, bool)
+    arr = np.asarray(immutable)
+    if arr.dtype == bool:
+        if arr.shape != (m,):
+            raise ValueError(f"expected an immutable mask of shape ({m},), got {arr.shape}")
+        return arr
+    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer) or np.any((arr < 0) | (arr >= m)):
+        raise ValueError(f"expected immutable feature indices in 0..{m - 1} or a ({m},) bool mask, got {immutable!r}")
+    mask = np.zeros(m, bool)
+    mask[arr] = True
+    return mask
