@@ -1,6 +1,8 @@
-"""FlatTree: import from scikit-learn and linear-tree, padding, save/load."""
+"""FlatTree: import from scikit-learn and linear-tree, padding, save/load, validation, the
+leaves' data support. (Hostile files: test_tree_files.py.)"""
 
 import json
+import warnings
 import zipfile
 
 import jax
@@ -9,7 +11,8 @@ import pytest
 from sklearn.linear_model import LinearRegression, Ridge
 from sklearn.tree import DecisionTreeRegressor
 
-from lmtcfe_jax import FlatTree, FlatTreeFormatError
+from lmtcfe_jax import FlatTree, FlatTreeFormatError, policies
+from lmtcfe_jax.tree import FlatTreeFormatWarning, leaf_support
 
 lineartree = pytest.importorskip("lineartree")
 
@@ -95,6 +98,7 @@ def test_save_load_round_trip(tmp_path, data):
     for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(loaded)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert loaded.max_depth == tree.max_depth
+    assert int(loaded.support_count.sum()) == len(X)  # the support is saved too
     assert FlatTree.load_metadata(path) == {"feature_names": ["a", "b", "c"]}
 
 
@@ -156,3 +160,225 @@ def test_bad_construction_inputs_are_named():
         FlatTree.from_sklearn(model, np.array([[np.nan]]))
     with pytest.raises(ValueError, match="feature_scale"):
         FlatTree.from_sklearn(model, np.array([[0.0], [1.0]]), feature_scale=[0.0])
+
+
+# ---------------------------------------------------------------- data support
+def _support_of(tree, X):
+    """Per-leaf min, max and count of X as the tree routes it (the reference)."""
+    X = np.asarray(X, np.float32)
+    leaf = np.asarray(tree.apply(X))
+    L, m = tree.num_leaves, tree.num_features
+    lower, upper = np.full((L, m), np.inf, np.float32), np.full((L, m), -np.inf, np.float32)
+    for i in np.unique(leaf):
+        lower[i], upper[i] = X[leaf == i].min(axis=0), X[leaf == i].max(axis=0)
+    return lower, upper, np.bincount(leaf, minlength=L)
+
+
+def _assert_support(tree, X):
+    lower, upper, count = _support_of(tree, X)
+    # Exact: the support is a min and max of the same float32 values, and the counts integers.
+    np.testing.assert_array_equal(np.asarray(tree.support_lower), lower)
+    np.testing.assert_array_equal(np.asarray(tree.support_upper), upper)
+    np.testing.assert_array_equal(np.asarray(tree.support_count), count)
+    assert tree.support_lower.dtype == np.float32 and tree.support_count.dtype == np.int32
+
+
+def test_support_from_sklearn_is_the_data_in_each_leaf(data):
+    X, Y, _ = data
+    model = DecisionTreeRegressor(max_leaf_nodes=60, min_samples_leaf=3, random_state=0).fit(X, Y)
+    tree = FlatTree.from_sklearn(model, X)
+    _assert_support(tree, X)
+    # scikit-learn routes the same float32 samples: its leaf sample counts agree.
+    np.testing.assert_array_equal(np.asarray(tree.support_count),
+                                  model.tree_.n_node_samples[np.asarray(tree.leaf_node)])
+    inside = (np.asarray(tree.leaf_lower) < np.asarray(tree.support_lower)) & (
+        np.asarray(tree.support_upper) <= np.asarray(tree.leaf_upper))
+    assert inside.all()  # strictly above the exclusive lower bound: a sample on it goes left
+
+
+def test_support_from_linear_tree_is_the_data_in_each_leaf(data):
+    X, Y, _ = data
+    model = lineartree.LinearTreeRegressor(LinearRegression(), max_depth=4, min_samples_leaf=40).fit(X, Y)
+    _assert_support(FlatTree.from_linear_tree(model, X), X)
+
+
+def test_support_of_samples_on_a_threshold_and_of_empty_leaves():
+    # Samples exactly on the split go left; a leaf that X does not reach has an empty support.
+    children_left, children_right = [1, -1, 3, -1, -1], [2, -1, 4, -1, -1]
+    feature, threshold = [0, -2, 0, -2, -2], [0.5, -2, 2.0, -2, -2]
+    X = np.array([[0.5, 1.0], [0.25, -1.0], [1.5, 3.0], [0.75, 2.0]])
+    lower, upper, count = leaf_support(children_left, children_right, feature, threshold, X)
+    np.testing.assert_array_equal(count, [0, 2, 0, 2, 0])
+    np.testing.assert_array_equal(lower[1], [0.25, -1.0])
+    np.testing.assert_array_equal(upper[1], [0.5, 1.0])
+    np.testing.assert_array_equal(lower[3], [0.75, 2.0])
+    assert np.all(lower[4] == np.inf) and np.all(upper[4] == -np.inf)
+    tree = FlatTree.from_arrays(
+        children_left=children_left, children_right=children_right, feature=feature,
+        threshold=threshold, leaf_coef=np.zeros((5, 1, 2)), leaf_intercept=np.zeros((5, 1)),
+        data_lower=X.min(0), data_upper=X.max(0), support_lower=lower, support_upper=upper,
+        support_count=count)
+    np.testing.assert_array_equal(np.asarray(tree.support_count), [2, 2, 0])
+    _assert_support(tree, X)
+
+
+def test_support_without_samples_is_the_leaf_box_within_the_data():
+    tree = FlatTree.from_arrays(
+        children_left=[1, -1, -1], children_right=[2, -1, -1], feature=[1, -2, -2],
+        threshold=[0.5, -2, -2], leaf_coef=np.zeros((3, 1, 2)), leaf_intercept=np.zeros((3, 1)),
+        data_lower=[0.0, 0.0], data_upper=[1.0, 2.0])
+    np.testing.assert_array_equal(np.asarray(tree.support_lower), [[0.0, 0.0], [0.0, 0.5]])
+    np.testing.assert_array_equal(np.asarray(tree.support_upper), [[1.0, 0.5], [1.0, 2.0]])
+    np.testing.assert_array_equal(np.asarray(tree.support_count), [-1, -1])
+
+
+def test_support_arguments_are_checked():
+    nodes = dict(children_left=[1, -1, -1], children_right=[2, -1, -1], feature=[0, -2, -2],
+                 threshold=[0.5, -2, -2], leaf_coef=np.zeros((3, 1, 1)),
+                 leaf_intercept=np.zeros((3, 1)), data_lower=[0.0], data_upper=[1.0])
+    with pytest.raises(ValueError, match="together"):
+        FlatTree.from_arrays(**nodes, support_lower=np.zeros((3, 1)))
+    good = leaf_support(*(nodes[k] for k in ("children_left", "children_right", "feature", "threshold")),
+                        X=np.array([[0.25], [1.0]]))
+    lower, upper, count = (a.copy() for a in good)
+    lower[2] = 0.25  # right leaf: x > 0.5
+    with pytest.raises(FlatTreeFormatError, match="array support_lower: leaf 1"):
+        FlatTree.from_arrays(**nodes, support_lower=lower, support_upper=upper, support_count=count)
+    with pytest.raises(FlatTreeFormatError, match=r"array support_lower: leaf 0 \(count 0\)"):
+        FlatTree.from_arrays(**nodes, support_lower=good[0], support_upper=good[1],
+                             support_count=np.array([0, 0, 1]))  # samples in leaf 0, count 0
+    with pytest.raises(FlatTreeFormatError, match=r"array support_count: leaf 1 \(count 3\)"):
+        FlatTree.from_arrays(**nodes, support_lower=np.full((3, 1), np.inf),
+                             support_upper=np.full((3, 1), -np.inf),
+                             support_count=np.array([0, 0, 3]))  # 3 samples, empty support
+    with pytest.raises(ValueError, match="support_count of shape"):
+        FlatTree.from_arrays(**nodes, support_lower=good[0], support_upper=good[1],
+                             support_count=np.zeros(2, int))
+
+
+def test_padding_leaves_have_an_empty_support(data):
+    X, Y, probe = data
+    tree = FlatTree.from_sklearn(DecisionTreeRegressor(max_leaf_nodes=12).fit(X, Y), X)
+    padded = tree.pad(tree.num_nodes + 7, tree.num_leaves + 4, tree.max_depth + 3).validate()
+    L = tree.num_leaves
+    assert np.all(np.asarray(padded.support_lower)[L:] == np.inf)
+    assert np.all(np.asarray(padded.support_upper)[L:] == -np.inf)
+    np.testing.assert_array_equal(np.asarray(padded.support_count)[L:], 0)
+    np.testing.assert_array_equal(np.asarray(padded.support_count)[:L], np.asarray(tree.support_count))
+    np.testing.assert_array_equal(np.asarray(padded.apply(probe)), np.asarray(tree.apply(probe)))
+
+
+def test_padded_tree_round_trips(tmp_path, data):
+    X, Y, _ = data
+    tree = FlatTree.from_sklearn(DecisionTreeRegressor(max_leaf_nodes=9).fit(X, Y), X)
+    padded = tree.pad(tree.num_nodes + 3, tree.num_leaves + 2, tree.max_depth + 1)
+    padded.save(tmp_path / "padded.npz")
+    loaded = FlatTree.load(tmp_path / "padded.npz")
+    for a, b in zip(jax.tree_util.tree_leaves(padded), jax.tree_util.tree_leaves(loaded)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert loaded.max_depth == padded.max_depth
+
+
+def _format_1_file(tree, path):
+    """What format 1 wrote: the arrays without the support, version 1."""
+    fields = ("feature", "threshold", "left", "right", "node_leaf", "leaf_node", "leaf_depth",
+              "leaf_path", "leaf_lower", "leaf_upper", "coef", "intercept", "leaf_mask",
+              "data_lower", "data_upper", "feature_scale", "output_scale")
+    arrays = {k: np.asarray(getattr(tree, k)) for k in fields}
+    np.savez_compressed(path, **arrays, format_name=np.array("lmtcfe_jax.FlatTree"),
+                        format_version=np.array(1, np.int64), max_depth=np.array(tree.max_depth, np.int64),
+                        metadata_json=np.array(json.dumps({"names": ["a", "b", "c"]})))
+
+
+def test_format_1_file_loads_with_one_warning_and_an_unknown_support(tmp_path, data):
+    X, Y, probe = data
+    tree = FlatTree.from_sklearn(DecisionTreeRegressor(max_leaf_nodes=15).fit(X, Y), X)
+    path = tmp_path / "old.npz"
+    _format_1_file(tree, path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        loaded = FlatTree.load(path)
+        assert FlatTree.load_metadata(path) == {"names": ["a", "b", "c"]}  # no warning
+    assert [w.category for w in caught] == [FlatTreeFormatWarning]
+    assert "format 1" in str(caught[0].message) and str(path) in str(caught[0].message)
+    assert issubclass(FlatTreeFormatWarning, UserWarning)
+    np.testing.assert_array_equal(np.asarray(loaded.support_count), -1)
+    lower = np.maximum(np.asarray(tree.leaf_lower), np.asarray(tree.data_lower))
+    upper = np.minimum(np.asarray(tree.leaf_upper), np.asarray(tree.data_upper))
+    np.testing.assert_array_equal(np.asarray(loaded.support_lower), lower)
+    np.testing.assert_array_equal(np.asarray(loaded.support_upper), upper)
+    np.testing.assert_array_equal(np.asarray(loaded.predict(probe)), np.asarray(tree.predict(probe)))
+    # Saved again, it is a current-format file: no warning.
+    loaded.save(tmp_path / "new.npz")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        FlatTree.load(tmp_path / "new.npz")
+
+
+@pytest.mark.parametrize("name, view", [("pendulum", "xy"), ("pendulum", "theta"), ("docking", None)])
+def test_shipped_format_1_trees_load_valid_with_the_warning(name, view):
+    with pytest.warns(FlatTreeFormatWarning, match="format 1"):
+        tree = FlatTree.load(policies.surrogate_path(name, view))
+    tree.validate()
+    assert np.all(np.asarray(tree.support_count) == -1)
+
+
+# ------------------------------------------------------------------ validation
+def _nodes(**changes):
+    nodes = dict(children_left=[1, -1, 3, -1, -1], children_right=[2, -1, 4, -1, -1],
+                 feature=[0, -2, 1, -2, -2], threshold=[0.5, -2, 0.0, -2, -2],
+                 leaf_coef=np.ones((5, 1, 2)), leaf_intercept=np.zeros((5, 1)),
+                 data_lower=[0.0, -1.0], data_upper=[1.0, 1.0])
+    return {**nodes, **changes}
+
+
+@pytest.mark.parametrize("changes, error, match", [
+    ({"threshold": [np.nan, -2, 0.0, -2, -2]}, FlatTreeFormatError, "array threshold: 1 NaN"),
+    ({"children_left": [1, -1, 0, -1, -1]}, ValueError, "children_left\[2\] = 0"),
+    ({"children_left": [1, -1, 2, -1, -1]}, ValueError, "children_left\[2\] = 2"),
+    ({"children_left": [1, -1, 7, -1, -1]}, ValueError, "children_left\[2\] = 7"),
+    ({"children_right": [2, 3, 4, -1, -1]}, ValueError, "children_right\[1\] = 3"),
+    ({"children_left": [1, -1, 1, -1, -1]}, ValueError, "do not form a tree.*node 1 is reached twice"),
+    ({"children_right": [2, -1, 3, -1, -1]}, ValueError, "node 3 is reached twice"),
+    ({"children_left": [1, -1, -1, -1, -1], "children_right": [2, -1, -1, -1, -1]}, ValueError,
+     r"nodes \[3, 4\] are not reached"),
+    ({"feature": [0, -2, 2, -2, -2]}, ValueError, "splits on feature 2, expected one of 0..1"),
+    ({"leaf_coef": np.full((5, 1, 2), np.nan)}, ValueError, "finite"),
+    ({"feature_scale": [1.0, -1.0]}, ValueError, "feature_scale"),
+])
+def test_from_arrays_refuses_what_is_not_a_tree(changes, error, match):
+    with pytest.raises(error, match=match):
+        FlatTree.from_arrays(**_nodes(**changes))
+
+
+def test_from_arrays_numbers_leaves_depth_first_left_first():
+    # The right subtree's nodes come first in the arrays; the numbering follows the tree.
+    tree = FlatTree.from_arrays(**_nodes(children_left=[3, -1, -1, -1, 1], children_right=[4, -1, -1, -1, 2],
+                                         feature=[0, -2, -2, -2, 1], threshold=[0.5, -2, -2, -2, 0.0]))
+    np.testing.assert_array_equal(np.asarray(tree.leaf_node), [3, 1, 2])
+    np.testing.assert_array_equal(np.asarray(tree.leaf_path), [[0, 3, -1], [0, 4, 1], [0, 4, 2]])
+    np.testing.assert_array_equal(np.asarray(tree.node_leaf), [-1, 1, 2, 0, -1])
+    np.testing.assert_array_equal(np.asarray(tree.leaf_depth), [1, 2, 2])
+    assert tree.max_depth == 2
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("node_leaf", lambda t: t.node_leaf.at[1].set(9), "array node_leaf: node_leaf\[1\] = 9"),
+    ("feature", lambda t: t.feature.at[0].set(5), "array feature: feature\[0\] = 5"),
+    ("leaf_lower", lambda t: t.leaf_lower.at[0, 0].set(-1.0), "array leaf_lower"),
+    ("left", lambda t: t.left.at[2].set(0), "array left: node 0 is reached twice"),
+    ("leaf_mask", lambda t: t.leaf_mask.at[2].set(False), "array leaf_mask"),
+    ("threshold", lambda t: t.threshold.astype(np.float16), "array threshold: dtype float16"),
+    ("support_count", lambda t: t.support_count.at[0].set(-3), "array support_count"),
+])
+def test_validate_names_the_array(field, value, match):
+    tree = FlatTree.from_arrays(**_nodes()).validate()
+    with pytest.raises(FlatTreeFormatError, match=match):
+        tree.replace(**{field: value(tree)}).validate()
+
+
+def test_max_depth_too_small_is_refused():
+    tree = FlatTree.from_arrays(**_nodes())
+    shallow = tree.replace(max_depth=1, leaf_path=tree.leaf_path[:, :2])
+    with pytest.raises(FlatTreeFormatError, match="array max_depth: 1 is too small"):
+        shallow.validate()
