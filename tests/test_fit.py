@@ -187,9 +187,45 @@ def test_collinear_and_constant_features_without_ridge():
     y = np.where(x[:, 0] <= t, 1 + x[:, 1], 4 - 2 * x[:, 0])
     model = LinearModelTreeRegressor(max_leaves=2, ridge=0.0, n_thresholds=32).fit(X, y)
     assert model.feature_[0] == 0 and model.threshold_[0] == t
+    # Exactly 0 by construction: a feature constant in a leaf is left out of its solve.
     assert np.isfinite(model.coef_).all() and np.all(model.coef_[:, :, 3] == 0)
     assert np.abs(model.coef_).max() < 10  # the minimum-norm solution, not a blow-up
     assert model.score(X, y) > 1 - 1e-9
+
+
+@pytest.mark.parametrize("ridge", [0.0, 1e-6, 1e-2])
+def test_feature_constant_in_one_leaf_gets_no_coefficient_there(ridge):
+    # x2 is constant where x0 <= t (and varies elsewhere): with the intercept it cannot be
+    # told apart in that leaf, so its coefficient there is 0 (not a share of the intercept
+    # that would tilt the leaf's model away from the data).
+    rng = np.random.default_rng(10)
+    X = rng.uniform(-1, 1, size=(3000, 3))
+    t = np.quantile(X[:, 0], 16 / 33, method="inverted_cdf")
+    X[:, 2] = np.where(X[:, 0] <= t, 0.7, X[:, 2])
+    y = np.where(X[:, 0] <= t, 5 + X[:, 1], -1 + 2 * X[:, 2] - X[:, 0])
+    model = LinearModelTreeRegressor(max_leaves=2, ridge=ridge, n_thresholds=32).fit(X, y)
+    assert model.feature_[0] == 0 and model.threshold_[0] == t
+    left, right = model.children_left_[0], model.children_right_[0]
+    assert model.coef_[left, 0, 2] == 0.0  # exactly, by construction
+    np.testing.assert_allclose(model.coef_[left, 0, :2], [0.0, 1.0], atol=1e-3)
+    np.testing.assert_allclose(model.intercept_[left], [5.0], atol=1e-3)
+    np.testing.assert_allclose(model.coef_[right, 0], [-1.0, 0.0, 2.0], atol=1e-3)
+
+
+def test_exported_support_is_the_training_data_in_each_leaf(piecewise_data):
+    X, Y = piecewise_data  # float32 values: the FlatTree routes them as the fit did
+    model = LinearModelTreeRegressor(max_leaves=12, n_thresholds=16).fit(X, Y)
+    tree = model.to_flat_tree()
+    X32 = X.astype(np.float32)
+    leaf = np.asarray(tree.apply(X32))
+    count = np.bincount(leaf, minlength=tree.num_leaves)
+    np.testing.assert_array_equal(np.asarray(tree.support_count), count)
+    np.testing.assert_array_equal(count, model.node_samples_[np.asarray(tree.leaf_node)])
+    for i in range(tree.num_leaves):  # exact: a min and max of the same float32 values
+        np.testing.assert_array_equal(np.asarray(tree.support_lower)[i], X32[leaf == i].min(axis=0))
+        np.testing.assert_array_equal(np.asarray(tree.support_upper)[i], X32[leaf == i].max(axis=0))
+    branch = model.children_left_ != -1
+    assert np.all(model.support_count_[branch] == 0) and np.all(model.support_lower_[branch] == np.inf)
 
 
 @pytest.mark.parametrize("bad, match", [
