@@ -14,7 +14,12 @@ from sklearn.tree import DecisionTreeRegressor
 from lmtcfe_jax import FlatTree, FlatTreeFormatError, policies
 from lmtcfe_jax.tree import FlatTreeFormatWarning, leaf_support
 
-lineartree = pytest.importorskip("lineartree")
+
+def _lineartree():
+    """The linear-tree package, or skip (only the linear-tree tests need it)."""
+    return pytest.importorskip(
+        "lineartree", reason="linear-tree is not installed: it needs scikit-learn < 1.6 ([test] "
+        "brings both on Python 3.11, [peers] on any Python)")
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +55,7 @@ def test_thresholds_keep_the_float32_split_exact():
 @pytest.mark.parametrize("estimator", [LinearRegression(), Ridge(alpha=1e-3)])
 @pytest.mark.parametrize("outputs", [1, 3])
 def test_from_linear_tree_matches_predict_and_apply(data, estimator, outputs):
+    lineartree = _lineartree()
     X, Y, probe = data
     y = Y[:, 0] if outputs == 1 else Y
     model = lineartree.LinearTreeRegressor(estimator, max_depth=5, min_samples_leaf=40).fit(X, y)
@@ -197,6 +203,7 @@ def test_support_from_sklearn_is_the_data_in_each_leaf(data):
 
 
 def test_support_from_linear_tree_is_the_data_in_each_leaf(data):
+    lineartree = _lineartree()
     X, Y, _ = data
     model = lineartree.LinearTreeRegressor(LinearRegression(), max_depth=4, min_samples_leaf=40).fit(X, Y)
     _assert_support(FlatTree.from_linear_tree(model, X), X)
