@@ -93,6 +93,11 @@ def main():
     previous = {}
     if args.skip_linear_tree:
         args.linear_tree_cases = []
+    from importlib.util import find_spec
+    if args.linear_tree_cases != [] and find_spec("lineartree") is None:
+        parser.error("linear-tree is not installed (it needs scikit-learn < 1.6): "
+                     "pip install -e '.[peers]' (or '.[bench]'), or --skip-linear-tree to reuse "
+                     "the linear-tree figures recorded in " + RESULTS)
     if args.linear_tree_cases is not None:
         with open(RESULTS) as fh:
             previous = json.load(fh)
