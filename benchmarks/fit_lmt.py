@@ -5,8 +5,8 @@ Data (until the pendulum and docking policy data exist): smooth synthetic multi-
 functions, 100,000 training and 20,000 held-out samples, uniform on [-1, 1]^m:
   "3x1": 3 inputs, 1 output;  "8x5": 8 inputs, 5 outputs.
 linear-tree grows depth-first to max_depth, so it is fitted first and ours is then given
-max_leaves equal to its leaf count (for 8x5, linear-tree's max_depth=9 did not finish in
-758 s, so it runs at max_depth=8: 256 leaves; ours is also reported at 312 leaves). Our
+max_leaves equal to its leaf count (for 8x5 linear-tree runs at max_depth=8: 256 leaves,
+as max_depth=9 takes too long; ours is also reported at 312 leaves). Our
 wall time excludes compilation: a first fit on the same data compiles, the reported wall
 time is the minimum over --repeats further fits (the 2 cores are shared: the load average
 is recorded), and compile_s = first fit - that minimum.

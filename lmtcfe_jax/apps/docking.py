@@ -67,7 +67,7 @@ def load_docking(policy_path=None, surrogate_path=None):
     env = envs.make("docking")
     view = views.get("docking")
     policy = policies.load("docking", path=policy_path)
-    tree, meta = s.load_surrogate("docking", None, surrogate_path, 8, 5, "the docking policy (8, 5)")
+    tree, meta = s.checked_surrogate("docking", None, surrogate_path, 8, 5, "the docking policy (8, 5)")
     return env, view, policy, tree, meta
 
 

@@ -95,7 +95,7 @@ def load_pendulum(view_name: str, policy_path=None, surrogate_path=None):
     except ValueError as err:
         raise ConfigError(f"view: {err}") from None
     policy = policies.load("pendulum", path=policy_path)
-    tree, meta = s.load_surrogate("pendulum", view_name, surrogate_path, view.num_features, 1,
+    tree, meta = s.checked_surrogate("pendulum", view_name, surrogate_path, view.num_features, 1,
                                   f"view {view_name!r} ({view.num_features} features, 1 output)")
     return view, policy, tree, meta
 

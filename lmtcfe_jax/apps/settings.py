@@ -149,8 +149,8 @@ def view_input_bounds(view, tree):
     return lo, hi
 
 
-def load_surrogate(name: str, view_name: str | None, path, num_features: int, num_outputs: int,
-                   what: str):
+def checked_surrogate(name: str, view_name: str | None, path, num_features: int, num_outputs: int,
+                      what: str):
     """(tree, metadata) of the shipped surrogate of policy ``name`` in ``view_name``, or
     of the tree file at ``path``; ConfigError unless it has ``num_features`` features and
     ``num_outputs`` outputs (the message says it does not fit ``what``)."""
@@ -190,6 +190,6 @@ def say(progress, text):
         progress(text)
 
 
-__all__ = ["ConfigError", "Job", "boolean", "check_common", "choice", "explain_kwargs",
-           "fidelity_report", "integer", "load_surrogate", "number", "optional_path", "quiet_brax_import",
+__all__ = ["ConfigError", "Job", "boolean", "check_common", "checked_surrogate", "choice",
+           "explain_kwargs", "fidelity_report", "integer", "number", "optional_path", "quiet_brax_import",
            "say", "target", "view_input_bounds"]
