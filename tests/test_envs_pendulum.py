@@ -52,7 +52,7 @@ def test_one_step_parity_with_gymnasium_float64():
     np.testing.assert_allclose(np.asarray(out.reward), reward, atol=1e-5, rtol=0)
     np.testing.assert_allclose(np.asarray(out_a.reward), reward, atol=1e-5, rtol=0)
     np.testing.assert_allclose(np.asarray(out_a.pipeline_state.theta_dot), after[:, 1], atol=1e-5, rtol=0)
-    assert np.abs(after[:, 1]).max() == 8.0  # the velocity clip was exercised
+    assert np.abs(after[:, 1]).max() == 8.0  # the velocity clip was exercised (exact: the bound itself)
     assert np.abs(u).max() > 2.0             # and the torque clip
 
 

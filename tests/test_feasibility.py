@@ -38,7 +38,7 @@ def test_circle_projection_is_the_nearest_point_of_the_arc_in_the_box():
         assert np.all(got[:2] >= lower[:2] - 1e-6) and np.all(got[:2] <= upper[:2] + 1e-6)
         # No point of the arc in the box is nearer (up to the sampling resolution).
         assert np.linalg.norm(got[:2] - point[:2]) <= np.linalg.norm(expected - point[:2]) + 1e-4
-        assert got[2] == point[2]
+        assert got[2] == point[2]  # exact: a feature outside the circle's pair is passed through
     assert checked > 100
 
 
@@ -90,4 +90,4 @@ def test_tightened_box_is_the_bounding_box_of_the_arc():
             continue
         np.testing.assert_allclose(tight_lower[i, :2], arc[inside].min(0), atol=1e-3)
         np.testing.assert_allclose(tight_upper[i, :2], arc[inside].max(0), atol=1e-3)
-        np.testing.assert_array_equal(tight_lower[i, 2], lower[i, 2])
+        np.testing.assert_array_equal(tight_lower[i, 2], lower[i, 2])  # passed through, exact

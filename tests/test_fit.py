@@ -36,6 +36,7 @@ def test_recovers_splits_at_candidate_thresholds(piecewise_data):
     model = LinearModelTreeRegressor(max_leaves=10, n_thresholds=32).fit(X, Y)
     assert model.n_leaves_ == 3
     root, right = 0, model.children_right_[0]
+    # Exact: thresholds are data values, picked by the same np.quantile call as t0 and t1.
     assert model.feature_[root] == 0 and model.threshold_[root] == t0
     assert model.feature_[right] == 1 and model.threshold_[right] == t1
     X_test = np.random.default_rng(1).uniform(0, 1, size=(2000, 3))
@@ -107,7 +108,7 @@ def test_split_and_linear_feature_subsets():
     y = np.abs(X[:, 0]) + 2 * X[:, 2]
     model = LinearModelTreeRegressor(max_leaves=6, split_features=[0], linear_features=[0, 2]).fit(X, y)
     assert set(model.feature_[model.children_left_ != -1]) == {0}
-    assert np.all(model.coef_[:, :, 1] == 0)
+    assert np.all(model.coef_[:, :, 1] == 0)  # exact: no column for a non-linear feature
     assert model.score(X, y) > 0.99
 
 

@@ -1,5 +1,6 @@
 """explain() split across 4 host devices, and across 2 processes with jax.distributed,
-gives exactly the one-device result."""
+gives exactly the one-device result (bit for bit: every chunk of ``state_chunk`` states is
+solved by the same compiled program, whichever device runs it)."""
 
 import os
 import socket

@@ -314,6 +314,7 @@ def test_format_1_file_loads_with_one_warning_and_an_unknown_support(tmp_path, d
     upper = np.minimum(np.asarray(tree.leaf_upper), np.asarray(tree.data_upper))
     np.testing.assert_array_equal(np.asarray(loaded.support_lower), lower)
     np.testing.assert_array_equal(np.asarray(loaded.support_upper), upper)
+    # Exact: the same arrays (bit for bit) through the same program.
     np.testing.assert_array_equal(np.asarray(loaded.predict(probe)), np.asarray(tree.predict(probe)))
     # Saved again, it is a current-format file: no warning.
     loaded.save(tmp_path / "new.npz")

@@ -45,6 +45,8 @@ def test_full_forward_thrust_settles_where_thrust_equals_damping():
     assert u_star == pytest.approx(1.31, abs=0.01)
     assert nus[-1, 0] == pytest.approx(u_star, rel=1e-4)
     assert np.all(np.diff(nus[:, 0]) >= -1e-6)            # monotone rise, no overshoot
+    # Exact by design: thrust() sums the mirrored terms so that they cancel exactly, and
+    # every sway and yaw term is then a product with 0 (a rounding error would grow).
     assert np.all(nus[:, 1:] == 0.0)                       # straight: no sway, no yaw
     # full reverse thrust: the same speed backwards
     _, back = _simulate([0.0, -25.0, 0.0, -25.0, 0.0], 60.0)
@@ -76,7 +78,7 @@ def test_symmetric_azimuth_forces_give_no_sway_or_yaw(force, angle):
     # equal forces, mirrored angles (toe-in/out); the bow thruster off
     command = [0.0, force, angle, force, -angle]
     tau = np.asarray(vs.thrust(P, jnp.asarray(command, jnp.float32)))
-    assert tau[1] == 0.0 and tau[2] == 0.0
+    assert tau[1] == 0.0 and tau[2] == 0.0  # exact by design, see vs.thrust
     assert tau[0] == pytest.approx(2 * force * np.cos(angle), abs=1e-4)
     etas, nus = _simulate(command, 30.0)
     assert np.all(nus[:, 1:] == 0.0) and np.all(etas[:, 1:] == 0.0)
