@@ -1,7 +1,6 @@
 """Hostile FlatTree files, made from a shipped tree: every tampering and damage is refused with
 a FlatTreeFormatError naming the array, never another exception; writes are atomic."""
 
-import errno
 import json
 import os
 import shutil
