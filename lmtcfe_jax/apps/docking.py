@@ -84,6 +84,7 @@ def prepare_docking(config: dict, progress=None) -> Job:
     figure_states = s.integer("figure_states", c["figure_states"], 0)
     env, view, policy, tree, meta = load_docking(s.optional_path("policy", c["policy"]),
                                                  s.optional_path("surrogate", c["surrogate"]))
+    # the envs import brax, which load_docking has imported quietly
     from lmtcfe_jax.envs.docking_geometry import (DOCKING_POSE_TOLERANCE, DockingPose, docking_pose,
                                                   docking_pose_feasibility)
     from lmtcfe_jax.envs.vessel import ACTION_NAMES, ACTION_SCALE, ACTION_UNITS
