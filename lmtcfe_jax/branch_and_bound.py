@@ -9,9 +9,12 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, solve_band,
+                                       solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
-from lmtcfe_jax.problem import LeafProblem, feasible_box, leaf_problem, lower_bounds, objective, refined_lower_bound
+from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, leaf_problem, lower_bounds,
+                                objective, refined_lower_bound)
 from lmtcfe_jax.solve import output_bounds_met, solve_leaf
 
 FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most this
@@ -72,13 +75,14 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         coef, intercept = tree.coef, tree.intercept
     else:
         coef, intercept = tree.coef[cand], tree.intercept[cand]
-    bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
+    if options.distance_only:
+        bound = requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, options)
+    else:
+        bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
-    problem = jax.vmap(leaf_problem, (None, 0, 0, 0, None))
-    solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
-                                  output_bounded=output_bounded, sparse=sparse, feasibility=feasibility)
-    solve = jax.vmap(solve_one, (0, None, 0))
+    problem = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), cons, options), (None, 0, 0, 0, None))
+    solve = jax.vmap(leaf_solver(options, cons), (0, None, 0))
     objectives = jax.vmap(objective, (0, 0, None))
     if options.uses_exact_bounds(r.shape[1], m):
         # Each bound is its leaf's optimum (shrunk by 1e-6): no search, solve the k best.
@@ -88,7 +92,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         sub = problem(tree, leaves, x[owner], r[owner], cons)
         x_new = solve(sub, wts, curvature[leaves])
         j = objectives(sub, x_new, wts)
-        ok = sub.feasible & jnp.isfinite(bound[owner, position]) & usable_points(sub, x_new, x[owner], wts, contrast, None)
+        ok = sub.feasible & jnp.isfinite(bound[owner, position]) & usable_points(sub, x_new, x[owner], wts, options, cons)
         neg, top = jax.lax.top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
         best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
         return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
@@ -118,7 +122,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         leaves = cand[owner, position]
         sub = tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])
-        usable = usable_points(sub, x_new, x[owner], wts, contrast, feasibility)
+        usable = usable_points(sub, x_new, x[owner], wts, options, cons)
         x_new = jnp.where(usable[:, None], x_new, sub.x)
         j = objectives(sub, x_new, wts)
         ok = picked & sub.feasible & jnp.isfinite(remaining[owner, position]) & usable & (j < ceiling[owner])
@@ -192,16 +196,60 @@ def tightened(sub: LeafProblem, feasibility) -> LeafProblem:
                         feasible=sub.feasible & jnp.all(lower <= upper, axis=-1))
 
 
-def usable_points(sub: LeafProblem, x_new, x, wts, contrast, feasibility):
-    """Solver points x_new (..., m) of the states x (..., m) that meet the output bounds and
-    the feasibility projection and, in contrast mode, change a feature: (...) bool."""
+def usable_points(sub: LeafProblem, x_new, x, wts, options: ExplainOptions, cons: Constraints):
+    """Solver points x_new (..., m) of the states x (..., m) that meet the output bounds, the
+    feasibility projection and the mode's requirement (contrast: a feature changes; change:
+    the asked change of the output, to 1e-5 output scales): (...) bool."""
     e = sub.e0 + jnp.einsum("...nm,...m->...n", sub.coef, x_new - sub.x)
     met = output_bounds_met
     for _ in range(x_new.ndim - 1):
         met = jax.vmap(met, (0, None, 0))
     ok = met(sub, wts, e) & jnp.all(jnp.isfinite(x_new), axis=-1)
-    if feasibility is not None:
-        ok = ok & (feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
-    if contrast:
+    if options.feasibility is not None:
+        ok = ok & (options.feasibility.residual(x_new) <= FEASIBILITY_TOLERANCE)
+    if options.contrast:
         ok = ok & jnp.any(jnp.abs(x_new - x) > wts.change_tol, axis=-1)
+    if options.mode == "change":
+        ok = ok & (change_margin(e, cons.change_up, cons.change_down, 1 / jnp.sqrt(wts.output))[0] >= -1e-5)
     return ok
+
+
+def requirement_problem(sub: LeafProblem, cons: Constraints, options: ExplainOptions) -> LeafProblem:
+    """The leaf problem with the hard target band as bounds on its output error (within
+    the output bounds); unchanged in the other modes."""
+    if not options.target_band:
+        return sub
+    return sub._replace(e_lower=jnp.maximum(sub.e_lower, -cons.band), e_upper=jnp.minimum(sub.e_upper, cons.band))
+
+
+def leaf_solver(options: ExplainOptions, cons: Constraints):
+    """The exact per-leaf solver of the options' mode: solve(sub, wts, curvature) -> (m,)."""
+    if options.mode == "change":
+        return lambda sub, wts, curvature: solve_change(sub, wts, cons.change_up, cons.change_down,
+                                                        options.sparse)[0]
+    if options.target_band and cons.output_lower.shape[0] == 1:
+        return lambda sub, wts, curvature: solve_band(sub, wts, options.sparse)[0]
+    return functools.partial(solve_leaf, opts=options.solver, contrast=options.contrast,
+                             output_bounded=options.output_bounded or options.target_band, sparse=options.sparse,
+                             feasibility=options.feasibility)
+
+
+def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons: Constraints, wts: Weights,
+                             options: ExplainOptions):
+    """Lower bounds on D (the distance alone) for the modes with a hard requirement: the
+    cost of reaching each leaf's box, +inf where the output's range over the box cannot
+    meet the requirement (change: any asked (output, direction); band: every output's
+    band, within the output bounds). Shapes as :func:`lmtcfe_jax.problem.lower_bounds`."""
+    S, n = r.shape
+    out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
+    if options.mode == "change":
+        lo, hi, asked = change_requirement(cons.change_up, cons.change_down)
+        lo, hi = jnp.where(asked, lo, jnp.inf), jnp.where(asked, hi, -jnp.inf)
+        both = jnp.concatenate([out_lower, out_lower], axis=1), jnp.concatenate([out_upper, out_upper], axis=1)
+        lo, hi = jnp.maximum(lo, both[0]), jnp.minimum(hi, both[1])                # (S, 2n)
+    else:
+        lo, hi = jnp.maximum(out_lower, -cons.band), jnp.minimum(out_upper, cons.band)
+    if coef.ndim == 3:
+        coef, intercept = coef[None], intercept[None]
+    return distance_lower_bounds(x, lower, upper, coef, intercept, r, feasible, wts, lo, hi,
+                                 any_of=options.mode == "change")

@@ -9,13 +9,18 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.branch_and_bound import tightened, usable_points
+from lmtcfe_jax.branch_and_bound import leaf_solver, requirement_problem, tightened, usable_points
+from lmtcfe_jax.minimal_change import change_margin
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.problem import leaf_problem, objective_of_error
 from lmtcfe_jax.solve import leaf_curvature, solve_leaf
 
 TARGET_CHUNK = 32   # states per chunk of the target rounds
 TRUST_RADIUS = 0.1  # target rounds: the first trust region, feature scales each way
+# Correction in the modes with a hard requirement aims past it, a margin for the error of
+# the black box's linearisation: 5% more change, or 0.9 of the band.
+CHANGE_AIM = 1.05
+BAND_AIM = 0.9
 
 
 def target_miss(y, target, cons, output_bounded, output_scale, target_tolerance):
@@ -30,6 +35,19 @@ def target_miss(y, target, cons, output_bounded, output_scale, target_tolerance)
     return jnp.max(jnp.maximum(outside, 0.0) / output_scale, axis=-1)
 
 
+def requirement_miss(y, r, cons, options: ExplainOptions, output_scale):
+    """How far outputs y (B, k, n) miss the mode's requirement, in output scales (0 where
+    met): change: the asked change from the reference r (B, n); target: the band (hard or
+    soft target's tolerance) around the target r, or the output bounds (see
+    :func:`target_miss`): (B, k)."""
+    if options.mode == "change":
+        return jnp.maximum(-change_margin(y - r[:, None, :], cons.change_up, cons.change_down, output_scale)[0], 0.0)
+    miss = target_miss(y, r, cons, options.output_bounded, output_scale, options.target_tolerance)
+    if options.target_band and options.output_bounded:   # the band as well as the bounds
+        miss = jnp.maximum(miss, target_miss(y, r, cons, False, output_scale, options.target_tolerance))
+    return miss
+
+
 def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, options: ExplainOptions,
             rounds: int, target_rounds: int):
     """Black-box correction of S states' k counterfactuals: ``rounds`` Gauss-Newton rounds
@@ -39,12 +57,16 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
     leaf, valid: (S, k), y_bb: (S, k, n) the black box at x_cf. Returns x_cf, leaf, valid,
     y_bb, best first by the black-box objective (where the options have target rounds,
     those meeting the target first)."""
-    black_box, by_target, solver, contrast = options.black_box, options.target_rounds > 0, options.solver, options.contrast
+    black_box, solver, contrast = options.black_box, options.solver, options.contrast
     output_bounded, sparse, feasibility = options.output_bounded, options.sparse, options.feasibility
     target_tolerance = options.target_tolerance
     S, k, m = x_cf.shape
     n = r.shape[1]
-    per_slot = jax.vmap(leaf_problem, (None, 0, None, None, None))
+    aim = cons._replace(
+        change_up=None if cons.change_up is None else CHANGE_AIM * cons.change_up,
+        change_down=None if cons.change_down is None else CHANGE_AIM * cons.change_down,
+        band=None if cons.band is None else BAND_AIM * cons.band)
+    per_slot = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), aim, options), (None, 0, None, None, None))
     sub = tightened(jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, jnp.maximum(leaf, 0), x, r, cons),
                      feasibility)
     jacobian = jax.vmap(jax.jacfwd(lambda z: call_black_box(black_box, z[None], n)[0]))
@@ -55,10 +77,10 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
     def black_box_objective(z, y, valid):
         return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
 
-    def miss(y):  # in target mode r is the target
-        if not by_target:
+    def miss(y):
+        if not options.checks_requirement:
             return jnp.zeros(y.shape[:2])
-        return target_miss(y, r, cons, output_bounded, output_scale, target_tolerance)
+        return requirement_miss(y, r, cons, options, output_scale)
 
     def linearised(sub, x_cf, y_bb, valid):  # the slots' problems with the black box's linearisation
         slots = x_cf.shape[1]
@@ -72,12 +94,12 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
         """Solve, then keep the new point where it misses the target by less or, missing it
         by as much, has a lower black-box J (and where ``move``)."""
         x_cf, y_bb, j_bb = carry
-        solve_one = functools.partial(solve_leaf, opts=solver, contrast=contrast,
-                                      output_bounded=bounded, sparse=sparse, feasibility=feasibility)
+        solve_one = leaf_solver(options, aim) if options.distance_only else functools.partial(
+            solve_leaf, opts=solver, contrast=contrast, output_bounded=bounded, sparse=sparse, feasibility=feasibility)
         x_new = jax.vmap(jax.vmap(solve_one, (0, None, 0)), (0, None, 0))(problem, wts, curvature)
         # A point short of an unreachable band still counts where it misses by less.
         usable = move & valid & usable_points(problem._replace(e_lower=sub.e_lower, e_upper=sub.e_upper), x_new,
-                                        x[:, None, :], wts, contrast, feasibility)
+                                              x[:, None, :], wts, options, aim)
         x_new = jnp.where(usable[..., None], x_new, x_cf)
         y_new = black_box_at(black_box, x_new, valid, x, n)
         j_new = jnp.where(usable, black_box_objective(x_new, y_new, valid), jnp.inf)

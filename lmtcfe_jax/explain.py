@@ -23,9 +23,10 @@ import jax.numpy as jnp
 
 from lmtcfe_jax.batching import map_chunks, map_selected_chunks
 from lmtcfe_jax.branch_and_bound import branch_and_bound
-from lmtcfe_jax.correction import TARGET_CHUNK, black_box_at, call_black_box, correct, target_miss
+from lmtcfe_jax.correction import TARGET_CHUNK, black_box_at, call_black_box, correct, requirement_miss
 from lmtcfe_jax.options import ExplainOptions
-from lmtcfe_jax.problem import Weights, objective_of_error
+from lmtcfe_jax.minimal_change import change_margin
+from lmtcfe_jax.problem import Weights, in_support, objective_of_error, within_support
 from lmtcfe_jax.sharding import across_processes, on_devices
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature
 from lmtcfe_jax.tree import FlatTree
@@ -39,6 +40,7 @@ class Status(enum.IntEnum):
     NO_IMPROVEMENT = 1   # contrast mode: no changed state beats the state itself
     INFEASIBLE = 2       # no candidate leaf satisfies the constraints
     INVALID_INPUT = 3    # the state (or its target, or the black box at it) is not finite
+    UNREACHABLE = 4      # change mode: no candidate leaf can give the asked change
 
 
 @flax.struct.dataclass
@@ -67,6 +69,19 @@ class Explanation:
       state_leaf: (B,) leaf of each state.
       reference_output: (B, n) y at the states (black box if given, else tree).
       target: (B, n) the target outputs in target mode, else None.
+      in_support: (B, k) bool, x_cf lies in its leaf's data support (the box of the
+        leaf's fitting samples widened by ``support_margin`` feature scales, in a leaf of
+        at least ``min_support`` samples; a tree without recorded support counts its leaf
+        boxes).
+      margin_tree, margin_black_box: (B, k), change mode and the hard target band: by how
+        much the tree's (the black box's) output at x_cf exceeds the requirement, in output
+        scales (change: the largest of the asked changes' margins; band: the least of the
+        outputs' distances inside the band); negative where it falls short. Else None
+        (margin_black_box also without a black box).
+      margin_output: (B, k) int32, the output whose margin ``margin_tree`` is (change: the
+        output whose change holds best; band: the output nearest the band's edge).
+      change_met: (B, k) bool, change mode with a black box: the black box at x_cf shows the
+        asked change (``margin_black_box >= 0``), else None.
     """
 
     x_cf: jax.Array
@@ -84,6 +99,11 @@ class Explanation:
     state_leaf: jax.Array
     reference_output: jax.Array
     target: jax.Array | None
+    in_support: jax.Array | None = None
+    margin_tree: jax.Array | None = None
+    margin_black_box: jax.Array | None = None
+    margin_output: jax.Array | None = None
+    change_met: jax.Array | None = None
 
 
 def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
@@ -92,7 +112,9 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
             input_bounds=None, output_bounds=None, immutable=None, feature_scale=None,
             output_scale=None, alpha: float = 1.0, beta: float = 1.0, sparsity: float = 0.0,
             feasibility=None, target_tolerance: float = 0.05, correction_rounds: int = 0,
-            target_rounds: int = 0, state_chunk: int | str = "auto", leaf_chunk: int | str = "auto", solver: SolverOptions = SolverOptions(),
+            target_rounds: int = 0, min_change=None, change_outputs=None, change_direction="either",
+            target_band: bool = False, support: str = "leaf", support_margin: float = 0.0, min_support: int = 1,
+            state_chunk: int | str = "auto", leaf_chunk: int | str = "auto", solver: SolverOptions = SolverOptions(),
             devices: Sequence[jax.Device] | None = None) -> Explanation:
     r"""Counterfactual explanations of a batch of states through a linear model tree.
 
@@ -101,7 +123,13 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     * contrast ("what if"): :math:`J = \sum_j w_j|x'_j-x_j| - \alpha\sum_i v_i(y'_i-y_i)^2
       + \lambda\|x'-x\|_0`, y the reference output at x;
     * target ("why not Y"): :math:`J = \sum_j w_j|x'_j-x_j| + \beta\sum_i v_i(y'_i-Y_i)^2
-      + \lambda\|x'-x\|_0`;
+      + \lambda\|x'-x\|_0`; with ``target_band=True``, :math:`J = D(x') = \sum_j
+      w_j|x'_j-x_j| + \lambda\|x'-x\|_0` subject to :math:`|y'_i - Y_i| \le`
+      ``target_tolerance`` output scales in every output (the nearest point in the band);
+    * change (minimal-change contrast, "what is the smallest change of state after which
+      the controller acts differently"): :math:`J = D(x')` subject to
+      :math:`|y'_i - y_i| \ge \delta_i` (``min_change``, in the outputs' units) in at least
+      one asked output and direction;
 
     with y' the leaf's linear model at x', :math:`w_j = 1/\text{feature\_scale}_j`,
     :math:`v_i = 1/\text{output\_scale}_i^2`, subject to the input bounds, output bounds
@@ -111,7 +139,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     Args:
       tree: the surrogate.
       states: (B, m) states x.
-      mode: "contrast" or "target".
+      mode: "contrast", "target" or "change".
       target: (n,) or (B, n) target outputs Y (target mode only).
       black_box: jit-able function (B, m) -> (B, n): gives the reference output y and
         verifies every counterfactual.
@@ -159,6 +187,14 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         they are exact (also no projection, m <= 12) there is no search: the k best
         leaves by bound are solved.
       solver: :class:`SolverOptions`.
+      min_change: change mode: δ, the least change of the output(s) (scalar or (n,), > 0,
+        in the outputs' units).
+      change_outputs: change mode: the outputs whose change counts (indices; default all).
+      change_direction: change mode: "either", "up" or "down", or one of those per output.
+      target_band: target mode: the tolerance as a hard constraint, J the distance alone.
+      support: "leaf" (anywhere in a leaf's box) or "data": x' also within its leaf's data
+        support (the box of the leaf's fitting samples, widened by ``support_margin``
+        feature scales), in leaves of at least ``min_support`` fitting samples only.
       devices: the devices the batch is split across (``jax.shard_map`` over a 1-D mesh);
         default all local devices, for batches of at least ``state_chunk`` states per
         device. The result equals one device's. Where ``jax.distributed`` is initialised
@@ -176,7 +212,9 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         immutable=immutable, feature_scale=feature_scale, output_scale=output_scale, alpha=alpha, beta=beta,
         sparsity=sparsity, feasibility=feasibility, target_tolerance=target_tolerance,
         correction_rounds=correction_rounds, target_rounds=target_rounds, state_chunk=state_chunk,
-        leaf_chunk=leaf_chunk, solver=solver)
+        leaf_chunk=leaf_chunk, solver=solver, min_change=min_change, change_outputs=change_outputs,
+        change_direction=change_direction, target_band=target_band, support=support,
+        support_margin=support_margin, min_support=min_support)
     local = tuple(jax.local_devices() if devices is None else devices)
     if devices is None and jax.process_count() > 1 and is_concrete(args[1]):
         return across_processes(_explain, args, options, local)
@@ -189,6 +227,8 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     """The pipeline over one device's batch: reference outputs, branch and bound per chunk
     of states, the black box's verification and correction, then the Explanation."""
     wts = Weights.of_scales(feature_scale, output_scale, quadratic, sparsity)
+    if options.support == "data":
+        tree = within_support(tree, options.support_margin * feature_scale, options.min_support)
     x, finite = _finite_rows(tree, states)
     state_leaf = tree.apply(x)
     y_ref, r, finite = _reference(tree, x, target, finite, options)
@@ -197,7 +237,7 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
                                curvature=leaf_curvature(tree.coef, wts.output), options=options)
     x_cf, leaf, obj, any_feasible = map_chunks(search, (x, r, state_leaf, j_self), options.state_chunk)
     valid = jnp.isfinite(obj) & finite[:, None]
-    status = _status(valid, finite, any_feasible, options.contrast)
+    status = _status(valid, finite, any_feasible, options.mode)
     y_cf_bb = None if options.black_box is None else black_box_at(options.black_box, x_cf, valid, x, tree.num_outputs)
     correction = functools.partial(correct, tree, cons=cons, wts=wts, output_scale=output_scale, options=options)
     if options.correction_rounds:
@@ -207,13 +247,13 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     if options.target_rounds:
         # Only the states with no explanation meeting the target, gathered into small
         # chunks (a round is skipped in a chunk once all its targets are met).
-        met = target_miss(y_cf_bb, target, cons, options.output_bounded, output_scale, options.target_tolerance) == 0
+        met = requirement_miss(y_cf_bb, target, cons, options, output_scale) == 0
         missed = jnp.any(valid, axis=1) & ~jnp.any(valid & met, axis=1)
         x_cf, leaf, valid, y_cf_bb = map_selected_chunks(
             functools.partial(correction, rounds=0, target_rounds=options.target_rounds),
             (x, r), (x_cf, leaf, valid, y_cf_bb), missed, TARGET_CHUNK)
     return _explanation(tree, states, x, r, target, y_ref, state_leaf, x_cf, leaf, obj, valid, y_cf_bb,
-                        status, cons, wts, output_scale, options)
+                        status, cons, wts, feature_scale, output_scale, options)
 
 
 def _finite_rows(tree, states):
@@ -224,11 +264,11 @@ def _finite_rows(tree, states):
 
 
 def _reference(tree, x, target, finite, options):
-    """The reference output y at the states (the black box's, else the tree's), r (y in
-    contrast mode, the target in target mode; 0 in invalid rows) and the rows whose y and
+    """The reference output y at the states (the black box's, else the tree's), r (the
+    target in target mode, else y; 0 in invalid rows) and the rows whose y and
     r are finite: (B, n), (B, n), (B,)."""
     y_ref = tree.predict(x) if options.black_box is None else call_black_box(options.black_box, x, tree.num_outputs)
-    r = y_ref if options.contrast else target
+    r = target if options.mode == "target" else y_ref
     finite = finite & jnp.all(jnp.isfinite(y_ref), axis=1) & jnp.all(jnp.isfinite(r), axis=1)
     return y_ref, jnp.where(finite[:, None], r, 0.0), finite
 
@@ -240,16 +280,17 @@ def _objective_at_state(tree, x, r, state_leaf, wts, quadratic, contrast):
     return jnp.where(contrast, quadratic * jnp.sum(wts.output * self_e * self_e, axis=1), jnp.inf)
 
 
-def _status(valid, finite, any_feasible, contrast):
+def _status(valid, finite, any_feasible, mode):
     """Each state's :class:`Status` from its explanations' validity: (B,) int32."""
+    unexplained = (Status.NO_IMPROVEMENT if mode == "contrast" else Status.UNREACHABLE if mode == "change"
+                   else Status.INFEASIBLE)
     return jnp.where(~finite, Status.INVALID_INPUT,
                      jnp.where(valid[:, 0], Status.OK,
-                               jnp.where(any_feasible & contrast, Status.NO_IMPROVEMENT,
-                                         Status.INFEASIBLE))).astype(jnp.int32)
+                               jnp.where(any_feasible | (mode == "change"), unexplained, Status.INFEASIBLE))).astype(jnp.int32)
 
 
 def _explanation(tree, states, x, r, target, y_ref, state_leaf, x_cf, leaf, obj, valid, y_cf_bb, status,
-                 cons, wts, output_scale, options) -> Explanation:
+                 cons, wts, feature_scale, output_scale, options) -> Explanation:
     """The Explanation: placeholders in the slots without one, the tree's and the black
     box's outputs and objectives at x_cf."""
     nan = jnp.float32(jnp.nan)
@@ -265,11 +306,30 @@ def _explanation(tree, states, x, r, target, y_ref, state_leaf, x_cf, leaf, obj,
         y_cf_bb = jnp.where(valid[..., None], y_cf_bb, nan)
         j_bb = jnp.where(valid, objective_of_error(x_cf - x[:, None, :], y_cf_bb - r[:, None, :], wts), jnp.inf)
         gap = jnp.abs(y_cf_tree - y_cf_bb)
-        if not options.contrast:
-            met = valid & (target_miss(y_cf_bb, target, cons, options.output_bounded, output_scale,
-                                       options.target_tolerance) == 0)
+        if options.mode == "target":
+            met = valid & (requirement_miss(y_cf_bb, target, cons, options, output_scale) == 0)
+    margin_tree = margin_bb = margin_output = change_met = None
+    if options.distance_only:
+        margin_tree, margin_output = _requirement_margin(y_cf_tree - r[:, None, :], cons, options, output_scale)
+        margin_tree = jnp.where(valid, margin_tree, -jnp.inf)
+        if options.black_box is not None:
+            margin_bb = jnp.where(valid, _requirement_margin(y_cf_bb - r[:, None, :], cons, options, output_scale)[0],
+                                  -jnp.inf)
+            change_met = valid & (margin_bb >= 0) if options.mode == "change" else None
+    supported = valid & in_support(tree, x_cf, jnp.maximum(leaf, 0), options.support_margin * feature_scale,
+                                   options.min_support)
     return Explanation(
         x_cf=x_cf, y_cf_tree=y_cf_tree, y_cf_black_box=y_cf_bb, fidelity_gap=gap,
         target_met=met, leaf=leaf.astype(jnp.int32), objective=obj, objective_black_box=j_bb, valid=valid,
         changed=changed, status=status, states=states, state_leaf=state_leaf, reference_output=y_ref,
-        target=None if options.contrast else target)
+        target=target if options.mode == "target" else None, in_support=supported, margin_tree=margin_tree,
+        margin_black_box=margin_bb, margin_output=margin_output, change_met=change_met)
+
+
+def _requirement_margin(e, cons, options, output_scale):
+    """By how much output errors e (B, k, n) exceed the mode's requirement, in output
+    scales, and the output it is measured on: (B, k), (B, k) int32."""
+    if options.mode == "change":
+        return change_margin(e, cons.change_up, cons.change_down, output_scale)
+    inside = (cons.band - jnp.abs(e)) / output_scale
+    return jnp.min(inside, axis=-1), jnp.argmin(inside, axis=-1).astype(jnp.int32)

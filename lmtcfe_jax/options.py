@@ -11,7 +11,8 @@ import numpy as np
 from lmtcfe_jax.problem import MAX_PROJECTED_DIM
 from lmtcfe_jax.solve import SolverOptions
 
-MODES = ("contrast", "target")
+MODES = ("contrast", "target", "change")
+SUPPORTS = ("leaf", "data")
 ORDERINGS = ("tree", "box")
 
 
@@ -34,16 +35,33 @@ class ExplainOptions:
     state_chunk: int
     leaf_chunk: int
     solver: SolverOptions
+    target_band: bool = False
+    support: str = "leaf"
+    support_margin: float = 0.0
+    min_support: int = 1
 
     @property
     def contrast(self) -> bool:
         return self.mode == "contrast"
 
+    @property
+    def distance_only(self) -> bool:
+        """Whether J is the distance alone under a hard requirement on the output
+        (minimal-change contrast, the hard target band)."""
+        return self.mode == "change" or self.target_band
+
+    @property
+    def checks_requirement(self) -> bool:
+        """Whether correction keeps points that meet the requirement (the change, the
+        band, the target) over those with a lower J."""
+        return self.distance_only or self.target_rounds > 0
+
     def uses_exact_bounds(self, num_outputs: int, num_features: int) -> bool:
         """Whether :func:`lmtcfe_jax.problem.lower_bounds` gives each leaf's optimum itself
         (target mode, one output, no L0, output bounds or feasibility projection): then one
         solve per explanation, no branch and bound."""
-        return (not self.contrast and num_outputs == 1 and num_features <= MAX_PROJECTED_DIM
+        return (self.mode == "target" and not self.target_band and num_outputs == 1
+                and num_features <= MAX_PROJECTED_DIM
                 and not self.output_bounded and not self.sparse and self.feasibility is None)
 
     def uses_refined_bounds(self, num_outputs: int, num_features: int) -> bool:
@@ -51,7 +69,8 @@ class ExplainOptions:
         :func:`lmtcfe_jax.problem.refined_lower_bound` before solving them: target mode with
         several outputs, no output bounds, L0 or feasibility projection, m up to the
         projection bound's limit."""
-        return (self.solver.refine_sweeps > 0 and not self.contrast and num_outputs > 1
+        return (self.solver.refine_sweeps > 0 and self.mode == "target" and not self.target_band
+                and num_outputs > 1
                 and num_features <= MAX_PROJECTED_DIM and not self.output_bounded and not self.sparse
                 and self.feasibility is None)
 

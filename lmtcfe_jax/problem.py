@@ -61,6 +61,11 @@ class Constraints(NamedTuple):
     output_lower: jax.Array  # (n,) -inf where unbounded
     output_upper: jax.Array  # (n,) +inf where unbounded
     immutable: jax.Array     # (m,) bool
+    # Minimal-change contrast: the least change asked of each output, up and down, in its
+    # units (+inf: not asked). Hard target band: its half-width around the target.
+    change_up: jax.Array | None = None    # (n,)
+    change_down: jax.Array | None = None  # (n,)
+    band: jax.Array | None = None         # (n,)
 
 
 class LeafProblem(NamedTuple):
@@ -89,6 +94,27 @@ def feasible_box(tree: FlatTree, leaf: jax.Array, x: jax.Array, cons: Constraint
     upper = jnp.where(cons.immutable, x, upper)
     non_empty = jnp.all((lower <= upper) & (fixed_ok | ~cons.immutable))
     return lower, upper, non_empty & tree.leaf_mask[leaf]
+
+
+def within_support(tree: FlatTree, margin: jax.Array, min_support: int) -> FlatTree:
+    """The tree with each leaf's box cut to its data support widened by ``margin`` (m,)
+    (feature units), and leaves of fewer than ``min_support`` fitting samples masked out
+    (a count of -1, unknown, keeps the leaf). The splits, and so ``apply``, are unchanged;
+    the searches of explain() then stay where the leaf's data lay."""
+    # Leaf lower bounds are exclusive: one float32 step below the widened inclusive minimum.
+    lower = jnp.maximum(tree.leaf_lower, jnp.nextafter(tree.support_lower - margin, -jnp.inf))
+    upper = jnp.minimum(tree.leaf_upper, tree.support_upper + margin)
+    enough = (tree.support_count >= min_support) | (tree.support_count < 0)
+    return tree.replace(leaf_lower=lower, leaf_upper=upper, leaf_mask=tree.leaf_mask & enough)
+
+
+def in_support(tree: FlatTree, x: jax.Array, leaf: jax.Array, margin: jax.Array, min_support: int) -> jax.Array:
+    """Whether points x (..., m) lie in their leaf's (...) data support widened by
+    ``margin`` (m,), in a leaf of at least ``min_support`` samples (or of unknown count):
+    (...) bool."""
+    inside = jnp.all((x >= tree.support_lower[leaf] - margin) & (x <= tree.support_upper[leaf] + margin), axis=-1)
+    count = tree.support_count[leaf]
+    return inside & ((count >= min_support) | (count < 0))
 
 
 def leaf_problem(tree: FlatTree, leaf: jax.Array, x: jax.Array, r: jax.Array,

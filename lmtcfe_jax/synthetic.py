@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from sklearn.tree import DecisionTreeRegressor
 
-from lmtcfe_jax.tree import FlatTree
+from lmtcfe_jax.tree import FlatTree, leaf_support
 
 
 def make_function(num_features: int, num_outputs: int, seed: int = 0):
@@ -43,7 +43,8 @@ def fit_tree(f, num_features: int, num_leaves: int, *, num_samples: int = 20000,
         design = np.c_[X[rows], np.ones(rows.sum())]
         solution = np.linalg.lstsq(design, Y[rows], rcond=None)[0]  # (m + 1, n)
         coef[node], intercept[node] = solution[:-1].T, solution[-1]
-    return FlatTree.from_arrays(
-        children_left=t.children_left, children_right=t.children_right, feature=t.feature,
-        threshold=t.threshold, leaf_coef=coef, leaf_intercept=intercept,
-        data_lower=X.min(axis=0), data_upper=X.max(axis=0))
+    nodes = dict(children_left=t.children_left, children_right=t.children_right, feature=t.feature,
+                 threshold=t.threshold)
+    support = dict(zip(("support_lower", "support_upper", "support_count"), leaf_support(**nodes, X=X)))
+    return FlatTree.from_arrays(**nodes, leaf_coef=coef, leaf_intercept=intercept,
+                                data_lower=X.min(axis=0), data_upper=X.max(axis=0), **support)

@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lmtcfe_jax.options import MODES, ORDERINGS, ExplainOptions, auto_leaf_chunk, auto_state_chunk
+from lmtcfe_jax.minimal_change import MAX_SUBSET_DIM
+from lmtcfe_jax.options import MODES, ORDERINGS, SUPPORTS, ExplainOptions, auto_leaf_chunk, auto_state_chunk
 from lmtcfe_jax.problem import Constraints
 from lmtcfe_jax.solve import SolverOptions
 from lmtcfe_jax.tree import FlatTree
@@ -17,7 +18,9 @@ from lmtcfe_jax.tree import FlatTree
 def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, candidates, ordering,
                    input_bounds, output_bounds, immutable, feature_scale, output_scale, alpha, beta,
                    sparsity, feasibility, target_tolerance, correction_rounds, target_rounds,
-                   state_chunk, leaf_chunk, solver: SolverOptions) -> tuple[tuple, ExplainOptions]:
+                   state_chunk, leaf_chunk, solver: SolverOptions, min_change=None, change_outputs=None,
+                   change_direction="either", target_band=False, support="leaf", support_margin=0.0,
+                   min_support=1) -> tuple[tuple, ExplainOptions]:
     """explain()'s arguments checked and converted: the traced arguments ``(tree, states
     (B, m), target (B, n) or None, constraints, feature_scale (m,), output_scale (n,),
     quadratic weight, sparsity)`` (float32) and the static options. Raises TypeError or
@@ -47,6 +50,29 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
                         ("target_tolerance", target_tolerance)):
         if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
             raise ValueError(f"expected {name} to be a finite number >= 0, got {value!r}")
+    if mode == "change" and min_change is None:
+        raise ValueError("change mode needs min_change: the least change of the output(s), in their units")
+    if mode != "change" and (min_change is not None or change_outputs is not None or change_direction != "either"):
+        raise ValueError("min_change, change_outputs and change_direction are used in change mode; pass mode='change'")
+    if not isinstance(target_band, (bool, np.bool_)):
+        raise TypeError(f"expected target_band to be a bool, got {target_band!r}")
+    if target_band and mode != "target":
+        raise ValueError("target_band makes the target tolerance a hard constraint: pass mode='target'")
+    if support not in SUPPORTS:
+        raise ValueError(f"unknown support {support!r}, expected one of {SUPPORTS}")
+    if not (isinstance(support_margin, (int, float, np.integer, np.floating)) and np.isfinite(support_margin)
+            and support_margin >= 0):
+        raise ValueError(f"expected support_margin to be a finite number >= 0 (feature scales), got {support_margin!r}")
+    if not (isinstance(min_support, (int, np.integer)) and not isinstance(min_support, bool) and min_support >= 0):
+        raise ValueError(f"expected min_support to be an int >= 0 (fitting samples), got {min_support!r}")
+    if mode == "change" or target_band:
+        if feasibility is not None:
+            raise ValueError("a feasibility projection works with mode 'contrast' and 'target' (soft); "
+                             "use support='data' or a feature view whose points are feasible")
+        if output_bounds is not None and n > 1 and mode == "change":
+            raise ValueError(f"change mode takes output_bounds with one output only (this tree has {n})")
+        if sparsity > 0 and m > MAX_SUBSET_DIM and (mode == "change" or n == 1):
+            raise ValueError(f"sparsity > 0 in this mode enumerates supports: at most {MAX_SUBSET_DIM} features, got {m}")
     if mode == "target":
         if target is None:
             raise ValueError(f"target mode needs a target of shape ({n},) or ({B}, {n})")
@@ -65,9 +91,9 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
     if correction_rounds and black_box is None:
         raise ValueError("correction_rounds corrects the surrogate with the black box: pass black_box")
     target_rounds = _count("target_rounds", target_rounds)
-    if target_rounds and (mode != "target" or black_box is None):
+    if target_rounds and (mode != "target" or black_box is None or target_band):
         raise ValueError("target_rounds moves counterfactuals to the black box's target: "
-                         "pass mode='target' and black_box")
+                         "pass mode='target' (without target_band) and black_box")
 
     in_lower, in_upper = _bounds("input_bounds", input_bounds, m, tree.data_lower, tree.data_upper)
     if mode == "contrast" and is_concrete(in_lower) and not (
@@ -75,9 +101,13 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         raise ValueError("contrast mode maximises the output change, so it needs finite input_bounds")
     out_lower, out_upper = _bounds("output_bounds", output_bounds, n,
                                    np.full(n, -np.inf, np.float32), np.full(n, np.inf, np.float32))
-    constraints = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m))
     f_scale = _scale("feature_scale", feature_scale, m, tree.feature_scale)
     o_scale = _scale("output_scale", output_scale, n, tree.output_scale)
+    change_up, change_down = (_change_asked(min_change, change_outputs, change_direction, n) if mode == "change"
+                              else (None, None))
+    constraints = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m),
+                              change_up=change_up, change_down=change_down,
+                              band=(np.float32(target_tolerance) * o_scale) if target_band else None)
     if state_chunk == "auto":
         state_chunk = auto_state_chunk(L, m)
     if leaf_chunk == "auto":
@@ -90,14 +120,47 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         feasibility=feasibility, num_explanations=int(num_explanations), num_candidates=num_candidates,
         ordering=ordering, target_tolerance=float(target_tolerance), correction_rounds=correction_rounds,
         target_rounds=target_rounds, state_chunk=max(1, min(int(state_chunk), B)), leaf_chunk=int(leaf_chunk),
-        solver=solver)
-    quadratic = np.float32(-alpha if mode == "contrast" else beta)
+        solver=solver, target_band=bool(target_band), support=support, support_margin=float(support_margin),
+        min_support=int(min_support))
+    quadratic = np.float32(-alpha if mode == "contrast" else 0.0 if (mode == "change" or target_band) else beta)
     return (tree, states, target, constraints, f_scale, o_scale, quadratic, np.float32(sparsity)), options
 
 
 def is_concrete(a) -> bool:
     """Whether ``a`` is a value, not a tracer (checks on values run only on concrete inputs)."""
     return not isinstance(a, jax.core.Tracer)
+
+
+_DIRECTIONS = ("either", "up", "down")
+
+
+def _change_asked(min_change, change_outputs, change_direction, n):
+    """The least change asked of each output, up and down ((n,) each, +inf where not
+    asked), from min_change (scalar or (n,), > 0, in the outputs' units), the outputs it
+    is asked of (indices, default all) and the direction(s)."""
+    delta = np.asarray(min_change, dtype=object if isinstance(min_change, str) else None)
+    if delta.dtype == object or not np.issubdtype(delta.dtype, np.number):
+        raise TypeError(f"expected min_change to be a number or ({n},) numbers, got {min_change!r}")
+    delta = np.broadcast_to(delta.astype(np.float64), (n,)) if delta.shape in ((), (1,), (n,)) else None
+    if delta is None:
+        raise ValueError(f"expected min_change of shape () or ({n},), got {np.shape(min_change)}")
+    if not np.all(np.isfinite(delta) & (delta > 0)) or np.any(delta > np.finfo(np.float32).max / 2):
+        raise ValueError(f"expected min_change to be positive, finite and within float32, got {min_change!r}")
+    chosen = np.ones(n, bool)
+    if change_outputs is not None:
+        idx = np.asarray(change_outputs)
+        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer) or np.any((idx < 0) | (idx >= n)):
+            raise ValueError(f"expected change_outputs to be output indices in 0..{n - 1}, got {change_outputs!r}")
+        chosen = np.zeros(n, bool)
+        chosen[idx] = True
+    directions = [change_direction] * n if isinstance(change_direction, str) else list(change_direction)
+    if len(directions) != n or any(d not in _DIRECTIONS for d in directions):
+        raise ValueError(f"expected change_direction to be one of {_DIRECTIONS} or {n} of them, got {change_direction!r}")
+    up = np.array([c and d in ("either", "up") for c, d in zip(chosen, directions)])
+    down = np.array([c and d in ("either", "down") for c, d in zip(chosen, directions)])
+    if not np.any(up | down):
+        raise ValueError("change_outputs and change_direction ask for no change at all")
+    return (np.where(up, delta, np.inf).astype(np.float32), np.where(down, delta, np.inf).astype(np.float32))
 
 
 def _count(name, value) -> int:

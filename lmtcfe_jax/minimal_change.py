@@ -1,0 +1,148 @@
+r"""The nearest point of a leaf whose output meets a linear requirement, exactly.
+
+Minimal-change contrast (``mode="change"``) and the hard target band
+(``target_band=True``) both minimise the distance alone,
+
+.. math::
+
+    D(x') = \sum_j w_j |x'_j - x_j| + \lambda \|x' - x\|_0,
+
+over the leaf's closed box, subject to a requirement on the leaf's output error
+:math:`e(x') = e_0 + C (x' - x)`:
+
+* change: :math:`e_i \ge \delta^+_i` or :math:`e_i \le -\delta^-_i` for at least one
+  output i (with e measured from the reference output y, so :math:`|y'_i - y_i| \ge
+  \delta_i` in a stated direction); the union over (i, sign) of problems with one linear
+  inequality each;
+* band, one output: :math:`lo \le e \le hi`.
+
+With one linear function :math:`g(d) = c \cdot d` to move into an interval, the problem is
+a fractional knapsack: from the box point nearest x (:math:`d^0`, the cheapest point of
+the box), each coordinate moves g at a constant cost per unit (:math:`w_j / |c_j|`, up to
+the box's room in the helpful direction), so filling the shortfall with the cheapest
+coordinates first is optimal. With :math:`\lambda > 0` every support of the moving
+coordinates is tried (``2^m`` of them; m up to :data:`MAX_SUBSET_DIM`).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lmtcfe_jax.problem import LeafProblem, Weights
+
+MAX_SUBSET_DIM = 10   # with L0: 2^m supports enumerated per leaf problem
+
+
+def interval_move(d_lower, d_upper, coef, e0, lo, hi, wts: Weights, sparse: bool):
+    """The cheapest move d (m,) in the box [d_lower, d_upper] (containing the state's
+    own position where d = 0 lies inside) with ``lo <= e0 + coef . d <= hi`` (coef (m,),
+    e0, lo, hi scalars), and its cost D(d): (m,), (). Cost +inf where no point of the box
+    meets it."""
+    d0 = jnp.clip(0.0, d_lower, d_upper)
+    g0 = e0 + jnp.sum(coef * d0)
+    down = g0 > hi
+    shortfall = jnp.where(g0 < lo, lo - g0, jnp.where(down, g0 - hi, 0.0))
+    c = jnp.where(down, -coef, coef)                      # moving c . d up by the shortfall
+    direction = jnp.sign(c)
+    room = jnp.where(direction > 0, d_upper - d0, jnp.where(direction < 0, d0 - d_lower, 0.0))
+    slope = jnp.abs(c)
+    capacity = jnp.where(slope > 0, slope * room, 0.0)    # output moved by each coordinate
+    price = jnp.where(capacity > 0, wts.feature / jnp.where(slope > 0, slope, 1.0), jnp.inf)
+    forced = jnp.abs(d0) > wts.change_tol
+
+    def fill(allowed):
+        cap = jnp.where(allowed, capacity, 0.0)
+        index = jnp.arange(d0.shape[0])
+        cheaper = (price[None, :] < price[:, None]) | ((price[None, :] == price[:, None])
+                                                       & (index[None, :] < index[:, None]))
+        before = jnp.sum(jnp.where(cheaper, cap[None, :], 0.0), axis=1)
+        used = jnp.clip(shortfall - before, 0.0, cap)
+        d = d0 + direction * jnp.where(slope > 0, used / jnp.where(slope > 0, slope, 1.0), 0.0)
+        met = (jnp.sum(cap) >= shortfall) & (lo <= hi)
+        changed = forced | (jnp.abs(d) > wts.change_tol)
+        cost = jnp.sum(wts.feature * jnp.abs(d)) + wts.sparsity * jnp.sum(changed)
+        return d, jnp.where(met, cost, jnp.inf)
+
+    m = d0.shape[0]
+    if not sparse:
+        return fill(jnp.ones(m, bool))
+    supports = jnp.asarray(list(itertools.product([False, True], repeat=m)))   # (2^m, m)
+    d, cost = jax.vmap(fill)(supports)
+    best = jnp.argmin(cost)
+    return d[best], cost[best]
+
+
+def change_requirement(change_up, change_down):
+    """The change requirement as the (2n,) intervals of e, one per (output, direction): up
+    ``[change_up_i, +inf)``, down ``(-inf, -change_down_i]``, and which are asked for
+    (a finite change): lo, hi, asked: (2n,)."""
+    n = change_up.shape[0]
+    lo = jnp.concatenate([change_up, jnp.full(n, -jnp.inf)])
+    hi = jnp.concatenate([jnp.full(n, jnp.inf), -change_down])
+    asked = jnp.concatenate([jnp.isfinite(change_up), jnp.isfinite(change_down)])
+    return lo, hi, asked
+
+
+def solve_change(p: LeafProblem, wts: Weights, change_up, change_down, sparse: bool):
+    """Minimal-change contrast in one leaf (unbatched): the nearest x' of the leaf box whose
+    output error e meets one of the asked (output, direction) changes, within the output
+    bounds where there is one output: x' (m,), its D (+inf where none can)."""
+    lo, hi, asked = change_requirement(change_up, change_down)
+    n = p.coef.shape[0]
+    output = jnp.concatenate([jnp.arange(n), jnp.arange(n)])
+    # Output bounds hold on the same output (explain allows them with one output only).
+    lo = jnp.maximum(lo, p.e_lower[output])
+    hi = jnp.minimum(hi, p.e_upper[output])
+    d_lower, d_upper = p.lower - p.x, p.upper - p.x
+    moves, costs = jax.vmap(lambda c, e, a, b: interval_move(d_lower, d_upper, c, e, a, b, wts, sparse))(
+        p.coef[output], p.e0[output], lo, hi)
+    costs = jnp.where(asked & p.feasible, costs, jnp.inf)
+    best = jnp.argmin(costs)
+    # Clipped: x + (lower - x) can round past the box's edge in float32.
+    return jnp.clip(p.x + moves[best], p.lower, p.upper), costs[best]
+
+
+def solve_band(p: LeafProblem, wts: Weights, sparse: bool):
+    """The hard target band with one output in one leaf (unbatched): the nearest x' of the
+    leaf box with ``e_lower <= e(x') <= e_upper`` (the band, within the output bounds, as
+    the problem's output bounds): x' (m,), its D (+inf where none can)."""
+    d, cost = interval_move(p.lower - p.x, p.upper - p.x, p.coef[0], p.e0[0], p.e_lower[0], p.e_upper[0],
+                            wts, sparse)
+    return jnp.clip(p.x + d, p.lower, p.upper), jnp.where(p.feasible, cost, jnp.inf)
+
+
+def change_margin(e, change_up, change_down, output_scale):
+    """How far errors e (..., n) from the reference exceed the asked change, in output
+    scales, over the asked (output, direction) pairs: the largest margin and its output
+    ((...), (...) int32; -inf and -1 where nothing is asked)."""
+    up = jnp.where(jnp.isfinite(change_up), (e - change_up) / output_scale, -jnp.inf)
+    down = jnp.where(jnp.isfinite(change_down), (-e - change_down) / output_scale, -jnp.inf)
+    margin = jnp.maximum(up, down)
+    return jnp.max(margin, axis=-1), jnp.argmax(margin, axis=-1).astype(jnp.int32)
+
+
+def distance_lower_bounds(x, lower, upper, coef, intercept, r, feasible, wts: Weights, lo, hi, any_of: bool):
+    """Lower bounds on D for S states over K leaves (the cost of reaching each leaf's box),
+    +inf where e's range over the box misses the requirement: with ``any_of``, one of the
+    intervals [lo, hi] (q,) of the outputs ``output`` ... (change: q = 2n, over outputs
+    0..n-1 then 0..n-1); else all of them (band: q = n).
+
+    x: (S, m), lower, upper: (S, K, m), coef: (K, n, m) or (S, K, n, m), intercept: (K, n)
+    or (S, K, n), r: (S, n), feasible: (S, K), lo, hi: (S, q). Returns (S, K)."""
+    gap = jnp.maximum(jnp.maximum(lower - x[:, None, :], x[:, None, :] - upper), 0.0)
+    base = jnp.sum(wts.feature * gap, axis=-1) + wts.sparsity * jnp.sum(gap > wts.change_tol, axis=-1)
+    closed = upper - lower < 1e30
+    mid = jnp.where(closed, (lower + upper) / 2, jnp.clip(x[:, None, :], lower, upper))
+    half = jnp.where(closed, (upper - lower) / 2, jnp.inf)
+    centre = jnp.sum(coef * mid[..., None, :], axis=-1) + intercept - r[:, None, :]   # (S, K, n)
+    radius = jnp.sum(jnp.where(coef != 0, jnp.abs(coef) * half[..., None, :], 0.0), axis=-1)
+    e_lo, e_hi = centre - radius, centre + radius
+    n = r.shape[1]
+    output = np.arange(lo.shape[1]) % n
+    meets = (e_hi[..., output] >= lo[:, None, :]) & (e_lo[..., output] <= hi[:, None, :]) & (lo <= hi)[:, None, :]
+    reachable = jnp.any(meets, axis=-1) if any_of else jnp.all(meets, axis=-1)
+    return jnp.where(feasible & reachable, base, jnp.inf)

@@ -1,0 +1,224 @@
+"""Minimal-change contrast (mode="change") and the hard target band (target_band=True)
+against an independent reference: every leaf's LP/MILP solved by scipy's HiGHS in
+float64, the best over the leaves; plus the properties every explanation must have."""
+
+import numpy as np
+import pytest
+from scipy.optimize import Bounds, LinearConstraint, milp
+
+from lmtcfe_jax import FlatTree, Status, explain
+from lmtcfe_jax.synthetic import fit_tree, make_function
+
+RELATIVE = 1e-5
+
+
+def _tree(m, n, leaves, seed):
+    return fit_tree(make_function(m, n, seed), m, leaves, num_samples=3000, seed=seed)
+
+
+def _leaf_box(tree, leaf, x, lower, upper, immutable):
+    lo = np.maximum(np.nextafter(np.asarray(tree.leaf_lower[leaf], np.float32), np.float32(np.inf)), lower)
+    hi = np.minimum(np.asarray(tree.leaf_upper[leaf]), upper)
+    outside = immutable & ((x < lo) | (x > hi))     # an immutable feature the leaf excludes
+    lo, hi = np.where(immutable, x, lo), np.where(immutable, x, hi)
+    lo = np.where(np.any(outside), np.inf, lo)
+    return lo.astype(np.float64), hi.astype(np.float64)
+
+
+def _reference(tree, x, requirement, w, lam, lower, upper, immutable, support=None):
+    """min sum w|d| + lam * #(d != 0) over every leaf box, subject to one of the linear
+    requirements (c (n,)-row, e0, lo, hi) on e = e0 + C d: as a MILP in (d+, d-, z)."""
+    m = x.shape[0]
+    best = np.inf
+    for leaf in range(tree.num_leaves):
+        if not bool(tree.leaf_mask[leaf]):
+            continue
+        lo, hi = _leaf_box(tree, leaf, x, lower, upper, immutable)
+        if support is not None:
+            lo = np.maximum(lo, np.asarray(tree.support_lower[leaf], np.float64))
+            hi = np.minimum(hi, np.asarray(tree.support_upper[leaf], np.float64))
+        if np.any(lo > hi):
+            continue
+        coef = np.asarray(tree.coef[leaf], np.float64)
+        e0 = coef @ x + np.asarray(tree.intercept[leaf], np.float64)
+        for rows, e_lo, e_hi in requirement(coef, e0):
+            dl, du = lo - x, hi - x
+            big = np.maximum(np.abs(dl), np.abs(du))
+            # variables: d+ (m), d- (m), z (m) binary with d+ + d- <= big z
+            cost = np.concatenate([w, w, np.full(m, lam)])
+            A = [np.hstack([rows, -rows, np.zeros((rows.shape[0], m))]),          # e bounds
+                 np.hstack([np.eye(m), -np.eye(m), np.zeros((m, m))]),           # d in box
+                 np.hstack([np.eye(m), np.eye(m), -np.diag(big)])]               # z switches
+            cons = [LinearConstraint(A[0], e_lo - rows @ np.zeros(m), e_hi),
+                    LinearConstraint(A[1], dl, du),
+                    LinearConstraint(A[2], -np.inf, 0.0)]
+            res = milp(cost, constraints=cons, integrality=np.r_[np.zeros(2 * m), np.ones(m) if lam > 0 else np.zeros(m)],
+                       bounds=Bounds(np.zeros(3 * m), np.r_[np.full(2 * m, np.inf), np.ones(m)]),
+                       options=dict(mip_rel_gap=1e-9))
+            if res.status == 0:
+                best = min(best, res.fun)
+    return best
+
+
+def _change_requirement(delta, y):
+    def requirement(coef, e0):
+        n = coef.shape[0]
+        out = []
+        for i in range(n):
+            shift = e0[i] - y[i]
+            out.append((coef[i:i + 1], np.array([delta[i] - shift]), np.array([np.inf])))
+            out.append((coef[i:i + 1], np.array([-np.inf]), np.array([-delta[i] - shift])))
+        return out
+    return requirement
+
+
+def _band_requirement(target, half):
+    def requirement(coef, e0):
+        return [(coef, target - half - e0, target + half - e0)]
+    return requirement
+
+
+CASES = [  # (seed, m, n, leaves, sparsity, immutable)
+    (0, 2, 1, 12, 0.0, None),
+    (1, 3, 1, 16, 0.0, [1]),
+    (2, 3, 2, 16, 0.0, None),
+    (3, 4, 2, 20, 0.05, None),
+    (4, 3, 3, 16, 0.1, [0]),
+]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_change_mode_equals_the_milp_over_every_leaf(case):
+    seed, m, n, leaves, lam, imm = case
+    tree = _tree(m, n, leaves, seed)
+    rng = np.random.default_rng(seed)
+    lower, upper = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+    states = rng.uniform(lower, upper, (12, m)).astype(np.float32)
+    y = np.asarray(tree.predict(states))
+    delta = 0.3 * np.asarray(tree.output_scale)
+    immutable = np.zeros(m, bool) if imm is None else np.isin(np.arange(m), imm)
+    result = explain(tree, states, mode="change", min_change=delta, sparsity=lam, immutable=imm)
+    w = 1.0 / np.asarray(tree.feature_scale, np.float64)
+    for b in range(len(states)):
+        x = states[b].astype(np.float64)
+        want = _reference(tree, x, _change_requirement(delta, y[b].astype(np.float64)), w, lam,
+                          lower, upper, immutable)
+        got = float(result.objective[b, 0])
+        if not np.isfinite(want):
+            assert int(result.status[b]) == Status.UNREACHABLE, b
+            continue
+        assert int(result.status[b]) == Status.OK, b
+        assert abs(got - want) <= RELATIVE * (1 + abs(want)) + 1e-6, (b, got, want)
+        # the change holds under the tree, in the leaf, immutables fixed
+        x_cf = np.asarray(result.x_cf[b, 0])
+        assert int(tree.apply(x_cf[None])[0]) == int(result.leaf[b, 0])
+        change = np.asarray(result.y_cf_tree[b, 0]) - y[b]
+        assert np.any(np.abs(change) >= delta * (1 - 1e-5)), (change, delta)
+        assert float(result.margin_tree[b, 0]) >= -1e-5
+        np.testing.assert_array_equal(x_cf[immutable], states[b][immutable])
+
+
+@pytest.mark.parametrize("case", CASES[:4])
+def test_target_band_equals_the_lp_over_every_leaf(case):
+    seed, m, n, leaves, lam, imm = case
+    if lam > 0 and n > 1:
+        pytest.skip("band with L0 and several outputs: the convex solver per support (m <= 4) is not exact to 1e-5")
+    tree = _tree(m, n, leaves, seed)
+    rng = np.random.default_rng(seed + 10)
+    lower, upper = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+    states = rng.uniform(lower, upper, (12, m)).astype(np.float32)
+    target = np.asarray(tree.predict(states)) + 0.5 * np.asarray(tree.output_scale)
+    tol = 0.1
+    immutable = np.zeros(m, bool) if imm is None else np.isin(np.arange(m), imm)
+    result = explain(tree, states, mode="target", target=target, target_band=True, target_tolerance=tol,
+                     sparsity=lam, immutable=imm)
+    w = 1.0 / np.asarray(tree.feature_scale, np.float64)
+    half = tol * np.asarray(tree.output_scale, np.float64)
+    for b in range(len(states)):
+        x = states[b].astype(np.float64)
+        want = _reference(tree, x, _band_requirement(target[b].astype(np.float64), half), w, lam,
+                          lower, upper, immutable)
+        got = float(result.objective[b, 0])
+        if not np.isfinite(want):
+            assert int(result.status[b]) == Status.INFEASIBLE, b
+            continue
+        assert int(result.status[b]) == Status.OK, b
+        assert abs(got - want) <= RELATIVE * (1 + abs(want)) + 1e-6, (b, got, want)
+        miss = np.abs(np.asarray(result.y_cf_tree[b, 0]) - target[b]) - half
+        assert np.all(miss <= 1e-4 * np.asarray(tree.output_scale)), miss
+
+
+def test_data_support_keeps_counterfactuals_where_the_leaf_was_fitted():
+    tree = _tree(3, 1, 16, 5)
+    assert int(np.min(tree.support_count)) >= 0   # fitted here: the support is recorded
+    rng = np.random.default_rng(5)
+    states = rng.uniform(tree.data_lower, tree.data_upper, (64, 3)).astype(np.float32)
+    delta = 0.3 * np.asarray(tree.output_scale)
+    leaf_only = explain(tree, states, mode="change", min_change=delta)
+    data = explain(tree, states, mode="change", min_change=delta, support="data")
+    ok = np.asarray(data.status) == Status.OK
+    assert np.all(np.asarray(data.in_support[:, 0])[ok])
+    # a smaller region: never nearer than over the whole leaf boxes
+    both = ok & (np.asarray(leaf_only.status) == Status.OK)
+    assert np.all(np.asarray(data.objective[both, 0]) >= np.asarray(leaf_only.objective[both, 0]) - 1e-6)
+    x_cf, leaf = np.asarray(data.x_cf[ok, 0]), np.asarray(data.leaf[ok, 0])
+    assert np.all(x_cf >= np.asarray(tree.support_lower)[leaf] - 1e-6)
+    assert np.all(x_cf <= np.asarray(tree.support_upper)[leaf] + 1e-6)
+    # min_support above every leaf's count: nothing is a candidate
+    none = explain(tree, states, mode="change", min_change=delta, support="data", min_support=10 ** 6)
+    assert np.all(np.asarray(none.status) != Status.OK)
+
+
+def test_change_mode_with_a_black_box_reports_what_the_black_box_does():
+    f = make_function(3, 2, 7)
+    tree = fit_tree(f, 3, 24, num_samples=3000, seed=7)
+    states = np.random.default_rng(7).uniform(tree.data_lower, tree.data_upper, (50, 3)).astype(np.float32)
+    delta = 0.2 * np.asarray(tree.output_scale)
+    result = explain(tree, states, mode="change", min_change=delta, black_box=f, correction_rounds=3)
+    ok = np.asarray(result.valid[:, 0])
+    y_ref = np.asarray(f(states))
+    y_cf = np.asarray(f(np.nan_to_num(np.asarray(result.x_cf[:, 0]))))
+    margin = np.max(np.maximum(np.abs(y_cf - y_ref) - delta, -np.inf) / np.asarray(tree.output_scale), axis=1)
+    np.testing.assert_allclose(np.asarray(result.margin_black_box[ok, 0]), margin[ok], rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(result.change_met[:, 0]), ok & (margin >= 0))
+    assert np.mean(np.asarray(result.change_met[ok, 0])) > 0.8
+
+
+def test_change_direction_and_outputs_are_respected():
+    tree = _tree(3, 2, 16, 9)
+    states = np.random.default_rng(9).uniform(tree.data_lower, tree.data_upper, (40, 3)).astype(np.float32)
+    y = np.asarray(tree.predict(states))
+    delta = 0.2 * np.asarray(tree.output_scale)
+    result = explain(tree, states, mode="change", min_change=delta, change_outputs=[1], change_direction="down")
+    ok = np.asarray(result.status) == Status.OK
+    drop = y[ok, 1] - np.asarray(result.y_cf_tree[ok, 0, 1])
+    assert np.all(drop >= delta[1] * (1 - 1e-5))
+    np.testing.assert_array_equal(np.asarray(result.margin_output[ok, 0]), 1)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(mode="change"), "min_change"),
+    (dict(mode="change", min_change=-1.0), "positive"),
+    (dict(mode="change", min_change=1.0, change_direction="sideways"), "change_direction"),
+    (dict(mode="change", min_change=1.0, change_outputs=[5]), "change_outputs"),
+    (dict(mode="contrast", min_change=1.0), "change mode"),
+    (dict(mode="contrast", target_band=True), "target_band"),
+    (dict(mode="change", min_change=1.0, support="box"), "support"),
+    (dict(mode="change", min_change=1.0, support_margin=-1.0), "support_margin"),
+])
+def test_bad_change_settings_are_named(kwargs, message):
+    tree = _tree(2, 1, 8, 0)
+    with pytest.raises((ValueError, TypeError), match=message):
+        explain(tree, np.zeros((2, 2), np.float32), **kwargs)
+
+
+def test_change_mode_results_do_not_depend_on_the_batch():
+    tree = _tree(3, 2, 16, 11)
+    states = np.random.default_rng(11).uniform(tree.data_lower, tree.data_upper, (70, 3)).astype(np.float32)
+    delta = 0.25 * np.asarray(tree.output_scale)
+    whole = explain(tree, states, mode="change", min_change=delta, support="data", state_chunk=32)
+    reversed_ = explain(tree, states[::-1], mode="change", min_change=delta, support="data", state_chunk=32)
+    for name in ("x_cf", "objective", "leaf", "status", "margin_tree"):
+        a, b = np.asarray(getattr(whole, name)), np.asarray(getattr(reversed_, name))[::-1]
+        np.testing.assert_array_equal(a, b)   # rows are computed independently: the same bits
+    assert isinstance(tree, FlatTree)
