@@ -25,7 +25,7 @@ from lmtcfe_jax.apps.pendulum import (FEASIBLE_TOLERANCE, MAX_TORQUE, PENDULUM_D
                                       PENDULUM_FILE_SECTIONS, circle_feasibility, circle_residual,
                                       feasible_share, load_pendulum, on_policy_states, pendulum_sampler,
                                       pendulum_targets, prepare_pendulum)
-from lmtcfe_jax.apps.settings import ConfigError, Job, check_common, quiet_brax_import, view_input_bounds
+from lmtcfe_jax.apps.settings import ConfigError, Job, check_common, view_input_bounds
 from lmtcfe_jax.apps.synthetic import SYNTHETIC_DEFAULTS, prepare_synthetic
 
 # The docking geometry of lmtcfe_jax.envs.docking_geometry, also importable from here.
@@ -61,11 +61,10 @@ def get(name: str) -> Application:
 
 
 def __getattr__(name: str):
-    """The names of :data:`_DOCKING_GEOMETRY`, imported on first use: importing the envs
-    imports brax, which only the pendulum and docking jobs need."""
+    """The names of :data:`_DOCKING_GEOMETRY`, imported on first use: the envs import brax
+    where it is installed, which the synthetic job does not need."""
     if name not in _DOCKING_GEOMETRY:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    quiet_brax_import()
     from lmtcfe_jax.envs import docking_geometry
     return getattr(docking_geometry, name)
 

@@ -62,7 +62,6 @@ def docking_targets(y, thruster: int, shift: float) -> np.ndarray:
 
 def load_docking(policy_path=None, surrogate_path=None):
     """(env, view, policy, tree, metadata) of the docking application."""
-    s.quiet_brax_import()
     from lmtcfe_jax import envs, policies, views
     env = envs.make("docking")
     view = views.get("docking")
@@ -73,6 +72,10 @@ def load_docking(policy_path=None, surrogate_path=None):
 
 def prepare_docking(config: dict, progress=None) -> Job:
     """The docking :class:`Job` from its settings (:data:`DOCKING_DEFAULTS`)."""
+    from lmtcfe_jax.envs.docking_geometry import (DOCKING_POSE_TOLERANCE, DockingPose, docking_pose,
+                                                  docking_pose_feasibility)
+    from lmtcfe_jax.envs.vessel import ACTION_NAMES, ACTION_SCALE, ACTION_UNITS
+
     c = s.check_common(config)
     target = s.target(c["target"], 5)
     thruster = s.integer("target_action", c["target_action"], 0)
@@ -84,11 +87,6 @@ def prepare_docking(config: dict, progress=None) -> Job:
     figure_states = s.integer("figure_states", c["figure_states"], 0)
     env, view, policy, tree, meta = load_docking(s.optional_path("policy", c["policy"]),
                                                  s.optional_path("surrogate", c["surrogate"]))
-    # the envs import brax, which load_docking has imported quietly
-    from lmtcfe_jax.envs.docking_geometry import (DOCKING_POSE_TOLERANCE, DockingPose, docking_pose,
-                                                  docking_pose_feasibility)
-    from lmtcfe_jax.envs.vessel import ACTION_NAMES, ACTION_SCALE, ACTION_UNITS
-
     black_box = jax.jit(view.black_box(policy))
     s.say(progress, f"rolling out the docking policy for {c['states']} on-policy states")
     states = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])

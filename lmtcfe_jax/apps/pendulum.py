@@ -88,7 +88,6 @@ def on_policy_states(policy, view, num: int, seed: int, episode_length: int = 20
 
 def load_pendulum(view_name: str, policy_path=None, surrogate_path=None):
     """(view, policy, tree, metadata) for the pendulum in ``view_name``."""
-    s.quiet_brax_import()
     from lmtcfe_jax import policies, views
     try:
         view = views.get("pendulum", view_name)

@@ -175,15 +175,6 @@ def fidelity_report(meta: dict):
         return None
 
 
-def quiet_brax_import():
-    """Import brax with stdout silenced: mujoco prints "Failed to import warp" lines when
-    the optional warp package is absent, which would land in the job's printed summary."""
-    import contextlib
-    import io
-    with contextlib.redirect_stdout(io.StringIO()):
-        import brax.envs.base  # noqa: F401
-
-
 def say(progress, text):
     """``progress(text)`` where a progress callback is given."""
     if progress is not None:
@@ -191,5 +182,5 @@ def say(progress, text):
 
 
 __all__ = ["ConfigError", "Job", "boolean", "check_common", "checked_surrogate", "choice",
-           "explain_kwargs", "fidelity_report", "integer", "number", "optional_path", "quiet_brax_import",
-           "say", "target", "view_input_bounds"]
+           "explain_kwargs", "fidelity_report", "integer", "number", "optional_path", "say",
+           "target", "view_input_bounds"]
