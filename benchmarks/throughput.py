@@ -1,6 +1,7 @@
 """States explained per second on synthetic trees of the paper's sizes.
 
-    python benchmarks/throughput.py [--states 4096] [--repeats 3] [--host-devices 2 --out benchmarks/results/throughput_2dev.json]
+    python benchmarks/throughput.py [--states 4096] [--repeats 3] [--modes contrast,target,change,band]
+                                    [--host-devices 2 --out benchmarks/results/throughput_2dev.json]
 
 Prints one JSON line per configuration (and writes them to
 benchmarks/results/throughput.json): compile time, states/s for a batch with
@@ -47,9 +48,15 @@ def run(config, mode, num_states, repeats, seed=0):
     tree = fit_tree(f, config["features"], config["leaves"], seed=seed)
     rng = np.random.default_rng(seed + 1)
     states = rng.uniform(-1, 1, size=(num_states, config["features"])).astype(np.float32)
-    kwargs = {"mode": mode, "candidates": "all"}
-    if mode == "target":
+    # "change": minimal-change contrast, 0.25 output scales either way; "band": the hard
+    # target band; both with data support.
+    kwargs = {"mode": "target" if mode == "band" else mode, "candidates": "all"}
+    if mode in ("target", "band"):
         kwargs["target"] = np.asarray(f(np.zeros((1, config["features"]))))[0] + 0.5
+    if mode == "change":
+        kwargs.update(min_change=0.25 * np.asarray(tree.output_scale), support="data")
+    if mode == "band":
+        kwargs.update(target_band=True, support="data")
     batch = lambda: explain(tree, states, **kwargs).objective
     single = lambda: explain(tree, states[:1], **kwargs).objective
     start = time.perf_counter()
@@ -58,7 +65,7 @@ def run(config, mode, num_states, repeats, seed=0):
     jax.block_until_ready(single())
     batch_s = _timed(batch, repeats)
     single_s = _timed(single, max(repeats, 20))
-    status = np.bincount(np.asarray(explain(tree, states, **kwargs).status), minlength=4)
+    status = np.bincount(np.asarray(explain(tree, states, **kwargs).status), minlength=5)
     return {
         "benchmark": "throughput", "tree": config["name"], "mode": mode,
         "leaves": tree.num_leaves, "features": config["features"], "outputs": config["outputs"],
@@ -66,7 +73,8 @@ def run(config, mode, num_states, repeats, seed=0):
         "batch_s": round(batch_s, 4), "states_per_s": round(num_states / batch_s, 1),
         "single_state_latency_ms": round(single_s * 1e3, 3),
         "status_counts": {"ok": int(status[0]), "no_improvement": int(status[1]),
-                          "infeasible": int(status[2]), "invalid_input": int(status[3])},
+                          "infeasible": int(status[2]), "invalid_input": int(status[3]),
+                          "unreachable": int(status[4])},
         "device": jax.devices()[0].device_kind, "devices": len(jax.local_devices()),
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
