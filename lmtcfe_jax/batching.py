@@ -33,13 +33,17 @@ def map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
     num = -(-B // chunk)
     pad = num * chunk - B
     gather = lambda a: pad_rows(a[order], pad).reshape((num, chunk) + a.shape[1:])
-    ins, outs = [gather(a) for a in inputs], [gather(a) for a in outputs]
+    ins, outs, chosen = [gather(a) for a in inputs], [gather(a) for a in outputs], gather(selected)
     count = -(-jnp.sum(selected) // chunk)
 
     def body(state):
         i, outs = state
         take = lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
-        new = fn(*[take(a) for a in ins], *[take(a) for a in outs])
+        old = [take(a) for a in outs]
+        new = fn(*[take(a) for a in ins], *old)
+        # The last chunk's other rows (unselected, or padding) keep what they had.
+        keep = take(chosen)
+        new = [jnp.where(keep.reshape(keep.shape + (1,) * (b.ndim - 1)), b, a) for a, b in zip(old, new)]
         return i + 1, [jax.lax.dynamic_update_index_in_dim(a, b, i, 0) for a, b in zip(outs, new)]
 
     _, outs = jax.lax.while_loop(lambda state: state[0] < count, body, (jnp.int32(0), outs))

@@ -222,3 +222,20 @@ def test_change_mode_results_do_not_depend_on_the_batch():
         a, b = np.asarray(getattr(whole, name)), np.asarray(getattr(reversed_, name))[::-1]
         np.testing.assert_array_equal(a, b)   # rows are computed independently: the same bits
     assert isinstance(tree, FlatTree)
+
+
+def test_target_rounds_leave_the_other_states_of_their_chunk_alone():
+    """A state that meets its target keeps its explanation whatever the states before it
+    in the batch (they once made it filler of their target rounds' last chunk)."""
+    f = make_function(3, 1, 3)
+    tree = fit_tree(f, 3, 24, num_samples=3000, seed=3)
+    rng = np.random.default_rng(3)
+    states = rng.uniform(tree.data_lower, tree.data_upper, (41, 3)).astype(np.float32)
+    y = np.asarray(f(states))
+    target = np.concatenate([np.full((40, 1), 1e3, np.float32), y[40:] + 0.1 * np.asarray(tree.output_scale)])
+    kwargs = dict(mode="target", black_box=f, correction_rounds=1, target_rounds=2)
+    alone = explain(tree, states[40:], target=target[40:], **kwargs)
+    after = explain(tree, states, target=target, **kwargs)
+    for name in ("x_cf", "leaf", "status", "target_met"):
+        np.testing.assert_allclose(np.asarray(getattr(after, name))[40:], np.asarray(getattr(alone, name)),
+                                   rtol=1e-6, atol=1e-6)
