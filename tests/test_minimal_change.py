@@ -232,7 +232,7 @@ def test_target_rounds_leave_the_other_states_of_their_chunk_alone():
     rng = np.random.default_rng(3)
     states = rng.uniform(tree.data_lower, tree.data_upper, (41, 3)).astype(np.float32)
     y = np.asarray(f(states))
-    target = np.concatenate([np.full((40, 1), 1e3, np.float32), y[40:] + 0.1 * np.asarray(tree.output_scale)])
+    target = np.concatenate([np.full((40, 1), 1e3, np.float32), y[40:] + 0.02 * np.asarray(tree.output_scale)])   # the state itself meets it
     kwargs = dict(mode="target", black_box=f, correction_rounds=1, target_rounds=2)
     alone = explain(tree, states[40:], target=target[40:], **kwargs)
     after = explain(tree, states, target=target, **kwargs)
