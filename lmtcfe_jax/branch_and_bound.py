@@ -222,13 +222,21 @@ def requirement_problem(sub: LeafProblem, cons: Constraints, options: ExplainOpt
     return sub._replace(e_lower=jnp.maximum(sub.e_lower, -cons.band), e_upper=jnp.minimum(sub.e_upper, cons.band))
 
 
+def closed_form_solver(options: ExplainOptions, cons: Constraints):
+    """The closed-form per-leaf solver of minimal change, or of the hard band with one
+    output: solve(sub, wts) -> x' (m,), D (); None in the other modes."""
+    if options.mode == "change":
+        return lambda sub, wts: solve_change(sub, wts, cons.change_up, cons.change_down, options.sparse)
+    if options.target_band and cons.output_lower.shape[0] == 1:
+        return lambda sub, wts: solve_band(sub, wts, options.sparse)
+    return None
+
+
 def leaf_solver(options: ExplainOptions, cons: Constraints):
     """The exact per-leaf solver of the options' mode: solve(sub, wts, curvature) -> (m,)."""
-    if options.mode == "change":
-        return lambda sub, wts, curvature: solve_change(sub, wts, cons.change_up, cons.change_down,
-                                                        options.sparse)[0]
-    if options.target_band and cons.output_lower.shape[0] == 1:
-        return lambda sub, wts, curvature: solve_band(sub, wts, options.sparse)[0]
+    closed_form = closed_form_solver(options, cons)
+    if closed_form is not None:
+        return lambda sub, wts, curvature: closed_form(sub, wts)[0]
     return functools.partial(solve_leaf, opts=options.solver, contrast=options.contrast,
                              output_bounded=options.output_bounded or options.target_band, sparse=options.sparse,
                              feasibility=options.feasibility)
@@ -236,11 +244,15 @@ def leaf_solver(options: ExplainOptions, cons: Constraints):
 
 def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons: Constraints, wts: Weights,
                              options: ExplainOptions):
-    """Lower bounds on D (the distance alone) for the modes with a hard requirement: the
-    cost of reaching each leaf's box, +inf where the output's range over the box cannot
-    meet the requirement (change: any asked (output, direction); band: every output's
-    band, within the output bounds). Shapes as :func:`lmtcfe_jax.problem.lower_bounds`."""
+    """Lower bounds on D (the distance alone) for the modes with a hard requirement. Where
+    the leaf problem has a closed form (:meth:`ExplainOptions.uses_exact_bounds`) each
+    leaf's optimum; else the cost of reaching each leaf's box, +inf where the output's
+    range over the box cannot meet the requirement (change: any asked (output,
+    direction); band: every output's band, within the output bounds). Shapes as
+    :func:`lmtcfe_jax.problem.lower_bounds`."""
     S, n = r.shape
+    if options.uses_exact_bounds(n, x.shape[1]):
+        return _leaf_optima(x, r, lower, upper, coef, intercept, feasible, cons, wts, options)
     out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
     if options.mode == "change":
         lo, hi, asked = change_requirement(cons.change_up, cons.change_down)
@@ -253,3 +265,18 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
         coef, intercept = coef[None], intercept[None]
     return distance_lower_bounds(x, lower, upper, coef, intercept, r, feasible, wts, lo, hi,
                                  any_of=options.mode == "change")
+
+
+def _leaf_optima(x, r, lower, upper, coef, intercept, feasible, cons, wts, options):
+    """D at each leaf's exact optimum (closed-form modes): (S, K), +inf where none."""
+    solve = closed_form_solver(options, cons)
+    per_state_coef = coef.ndim == 4
+
+    def one(xs, rs, lo, hi, c, b, ok):
+        p = LeafProblem(x=xs, lower=lo, upper=hi, coef=c, e0=jnp.sum(c * xs, axis=-1) + b - rs,
+                        e_lower=cons.output_lower - rs, e_upper=cons.output_upper - rs, feasible=ok)
+        return solve(requirement_problem(p, cons, options), wts)[1]
+
+    leaves = jax.vmap(one, (None, None, 0, 0, 0, 0, 0))
+    axes = (0, 0, 0, 0, 0 if per_state_coef else None, 0 if per_state_coef else None, 0)
+    return jax.vmap(leaves, axes)(x, r, lower, upper, coef, intercept, feasible)

@@ -57,11 +57,13 @@ class ExplainOptions:
         return self.distance_only or self.target_rounds > 0
 
     def uses_exact_bounds(self, num_outputs: int, num_features: int) -> bool:
-        """Whether :func:`lmtcfe_jax.problem.lower_bounds` gives each leaf's optimum itself
-        (target mode, one output, no L0, output bounds or feasibility projection): then one
-        solve per explanation, no branch and bound."""
-        return (self.mode == "target" and not self.target_band and num_outputs == 1
-                and num_features <= MAX_PROJECTED_DIM
+        """Whether the leaves' bounds are their optima themselves: then one solve per
+        explanation, no branch and bound. :func:`lmtcfe_jax.problem.lower_bounds` in target
+        mode with one output, no L0, output bounds or feasibility projection; the closed
+        form of minimal change (and of the hard band with one output) without L0."""
+        if self.distance_only:
+            return not self.sparse and (self.mode == "change" or num_outputs == 1)
+        return (self.mode == "target" and num_outputs == 1 and num_features <= MAX_PROJECTED_DIM
                 and not self.output_bounded and not self.sparse and self.feasibility is None)
 
     def uses_refined_bounds(self, num_outputs: int, num_features: int) -> bool:
