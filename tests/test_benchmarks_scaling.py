@@ -10,8 +10,10 @@ import sys
 
 import pytest
 
+from lmtcfe_jax import Status
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-STATUSES = {"ok", "no_improvement", "infeasible", "invalid_input"}
+STATUSES = {s.name.lower() for s in Status}
 
 
 @pytest.fixture(scope="module")
