@@ -60,6 +60,18 @@ def _reference(tree, x, requirement, w, lam, lower, upper, immutable, support=No
     return best
 
 
+def _matches_reference(result, b, want, unexplained) -> bool:
+    """State b's J equals the reference optimum ``want``, or both say there is none (the
+    state's status then ``unexplained``). Whether there is an explanation to check further."""
+    if not np.isfinite(want):
+        assert int(result.status[b]) == unexplained, b
+        return False
+    got = float(result.objective[b, 0])
+    assert int(result.status[b]) == Status.OK, b
+    assert abs(got - want) <= RELATIVE * (1 + abs(want)) + 1e-6, (b, got, want)
+    return True
+
+
 def _change_requirement(delta, y):
     def requirement(coef, e0):
         n = coef.shape[0]
@@ -103,12 +115,8 @@ def test_change_mode_equals_the_milp_over_every_leaf(case):
         x = states[b].astype(np.float64)
         want = _reference(tree, x, _change_requirement(delta, y[b].astype(np.float64)), w, lam,
                           lower, upper, immutable)
-        got = float(result.objective[b, 0])
-        if not np.isfinite(want):
-            assert int(result.status[b]) == Status.UNREACHABLE, b
+        if not _matches_reference(result, b, want, Status.UNREACHABLE):
             continue
-        assert int(result.status[b]) == Status.OK, b
-        assert abs(got - want) <= RELATIVE * (1 + abs(want)) + 1e-6, (b, got, want)
         # the change holds under the tree, in the leaf, immutables fixed
         x_cf = np.asarray(result.x_cf[b, 0])
         assert int(tree.apply(x_cf[None])[0]) == int(result.leaf[b, 0])
@@ -138,12 +146,8 @@ def test_target_band_equals_the_lp_over_every_leaf(case):
         x = states[b].astype(np.float64)
         want = _reference(tree, x, _band_requirement(target[b].astype(np.float64), half), w, lam,
                           lower, upper, immutable)
-        got = float(result.objective[b, 0])
-        if not np.isfinite(want):
-            assert int(result.status[b]) == Status.INFEASIBLE, b
+        if not _matches_reference(result, b, want, Status.INFEASIBLE):
             continue
-        assert int(result.status[b]) == Status.OK, b
-        assert abs(got - want) <= RELATIVE * (1 + abs(want)) + 1e-6, (b, got, want)
         miss = np.abs(np.asarray(result.y_cf_tree[b, 0]) - target[b]) - half
         assert np.all(miss <= 1e-4 * np.asarray(tree.output_scale)), miss
 
