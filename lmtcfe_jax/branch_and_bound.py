@@ -59,7 +59,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     """
     num_explanations, num_candidates, ordering = options.num_explanations, options.num_candidates, options.ordering
     leaf_chunk, solver, contrast = options.leaf_chunk, options.solver, options.contrast
-    output_bounded, sparse, feasibility = options.output_bounded, options.sparse, options.feasibility
+    feasibility = options.feasibility
     S, m = x.shape
     cand = candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)  # (S, K)
     K = cand.shape[1]
