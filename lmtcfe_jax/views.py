@@ -10,14 +10,24 @@ The pendulum (observation (cos θ, sin θ, θ̇)) has two views:
 * ``"theta"``: (θ, θ̇) with θ ∈ [−π, π] (0 = upright); ``from_observation`` takes
   θ = atan2(sin θ, cos θ).
 
-The docking vessel (:mod:`lmtcfe_jax.envs.docking`) has one view, ``"obs"`` (its default):
-its 8 observations (x̃, ỹ, ψ̃, d_obs, ψ̃_obs, u, v, r) themselves, in m, rad, m/s and rad/s,
-with bounds over the 40 m × 30 m basin (x̃, ỹ within its diagonal, d_obs up to half its
-width) and the vessel's speed range (top surge speed 1.31 m/s; sway and yaw rate under full
-lateral thrust and turning moment about 0.4 m/s and 1.26 rad/s, with margin).
+The docking vessel (:mod:`lmtcfe_jax.envs.docking`) has two views:
+
+* ``"obs"`` (its default): its 8 observations (x̃, ỹ, ψ̃, d_obs, ψ̃_obs, u, v, r)
+  themselves, in m, rad, m/s and rad/s, with bounds over the 40 m × 30 m basin (x̃, ỹ
+  within its diagonal, d_obs up to half its width) and the vessel's speed range (top surge
+  speed 1.31 m/s; sway and yaw rate under full lateral thrust and turning moment about
+  0.4 m/s and 1.26 rad/s, with margin). Most of its points are no real situation: d_obs and
+  ψ̃_obs are set by the pose, not free;
+* ``"pose"``: the vessel's independent coordinates (x̃, ỹ, ψ̃, u, v, r), the pose relative
+  to the berth and the velocities, with the obs view's bounds; ``to_observation`` computes
+  d_obs and ψ̃_obs from the pose with the harbour of ``envs.make("docking")``
+  (:func:`lmtcfe_jax.envs.docking_geometry.pose_view_to_observation`), so every point is a
+  real pose (whether its hull is clear of the obstacles:
+  :func:`~lmtcfe_jax.envs.docking_geometry.docking_pose_clearance`). It is built on first
+  use (it makes the env).
 
 ``get("pendulum", "theta")`` returns a view; ``get("docking")`` the env's default view
-(:data:`DEFAULT_VIEWS`).
+(:data:`DEFAULT_VIEWS`); ``names("docking")`` lists ``["obs", "pose"]``.
 """
 
 from __future__ import annotations
@@ -105,20 +115,39 @@ _VIEWS = {
 DEFAULT_VIEWS = {"pendulum": "xy", "docking": "obs"}
 
 
+def _docking_pose_view() -> FeatureView:
+    # Imported here: the view needs the env (its harbour), which views need not import.
+    from lmtcfe_jax import envs
+    from lmtcfe_jax.envs import docking_geometry as geometry
+    pose_features = np.array([0, 1, 2, 5, 6, 7])   # the obs view's features the pose view keeps
+    obs_view = _VIEWS[("docking", "obs")]
+    return FeatureView(
+        name="pose", feature_names=geometry.POSE_VIEW_NAMES, feature_units=geometry.POSE_VIEW_UNITS,
+        to_observation=geometry.pose_view_to_observation(envs.make("docking")),
+        from_observation=geometry.pose_view_from_observation,
+        lower=obs_view.lower[pose_features].copy(), upper=obs_view.upper[pose_features].copy())
+
+
+# Views built on first use by get() and kept in _VIEWS (one object, so jit caches hold).
+_LAZY_VIEWS: dict[tuple[str, str], Callable[[], FeatureView]] = {("docking", "pose"): _docking_pose_view}
+
+
 def get(env: str, view: str | None = None) -> FeatureView:
     """The feature view ``view`` of environment ``env`` (``get("pendulum", "xy")``); without
     ``view``, the env's default view (:data:`DEFAULT_VIEWS`)."""
     if view is None and env in DEFAULT_VIEWS:
         view = DEFAULT_VIEWS[env]
+    if (env, view) not in _VIEWS and (env, view) in _LAZY_VIEWS:
+        _VIEWS[(env, view)] = _LAZY_VIEWS[(env, view)]()
     if (env, view) not in _VIEWS:
-        known = sorted(v for e, v in _VIEWS if e == env)
+        known = names(env)
         raise ValueError(f"no view {view!r} of {env!r}; known: {known or sorted({e for e, _ in _VIEWS})}")
     return _VIEWS[(env, view)]
 
 
 def names(env: str) -> list[str]:
     """The views of ``env``."""
-    return [v for e, v in _VIEWS if e == env]
+    return list(dict.fromkeys(v for e, v in [*_VIEWS, *_LAZY_VIEWS] if e == env))
 
 
 __all__ = ["DEFAULT_VIEWS", "FeatureView", "get", "names"]

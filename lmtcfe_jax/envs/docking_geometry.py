@@ -7,6 +7,13 @@ observations (d_obs, ψ̃_obs) (features 3, 4) are then what the harbour gives a
 (:func:`docking_obstacle_observations`); a point of the 8-feature space is physically
 consistent where they agree (:func:`docking_pose_feasibility`), and :class:`DockingPose`
 is the feasibility projection that makes them agree.
+
+The pose view (``views.get("docking", "pose")``) explains the vessel in its independent
+coordinates instead: (x̃, ỹ, ψ̃, u, v, r), every point a real pose.
+:func:`pose_view_to_observation` gives the 8 observations there (d_obs, ψ̃_obs from the
+harbour exactly as :meth:`DockingEnv.observe` does), :func:`pose_view_from_observation`
+drops d_obs, ψ̃_obs, and :func:`docking_pose_clearance` says whether the hull at a pose is
+clear of walls, quay and obstacles.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lmtcfe_jax.envs.docking import VesselState
+from lmtcfe_jax.envs.docking import VesselState, hull_in_world
 
 DOCKING_POSE_TOLERANCE = (0.05, 0.05)   # m, rad: |d_obs|, |ψ̃_obs| mismatch still feasible
 
@@ -122,5 +129,95 @@ def docking_pose_feasibility(env, x, tolerance=DOCKING_POSE_TOLERANCE):
     return feasible, pose, err
 
 
-__all__ = ["DOCKING_POSE_TOLERANCE", "DockingPose", "docking_obstacle_observations", "docking_pose",
-           "docking_pose_feasibility"]
+POSE_VIEW_NAMES = ("x_berth", "y_berth", "psi_berth", "u", "v", "r")
+POSE_VIEW_UNITS = ("m", "m", "rad", "m/s", "m/s", "rad/s")
+_POSE_OBSTACLE = slice(3, 5)   # d_obs, ψ̃_obs: the observations the pose view leaves out
+
+
+def pose_view_to_observation(env):
+    """Jit-able map of pose-view points (..., 6) = (x̃, ỹ, ψ̃, u, v, r) to the env's 8
+    observations (..., 8): x̃, ỹ, ψ̃ and u, v, r as given, d_obs and ψ̃_obs those of
+    :meth:`DockingEnv.observe` at the pose η that x̃, ỹ, ψ̃ describe (:func:`docking_pose`).
+
+    x̃, ỹ, ψ̃ pass through rather than being recomputed from η, so that
+    ``to_observation(from_observation(obs))`` returns a real observation's first three
+    features bit for bit (recomputing them would add float32 round-off); ψ̃ = π, which the
+    env writes as −π, is the one point where the two differ."""
+    berth = jnp.asarray(env.berth, jnp.float32)
+
+    def obstacle_at(eta):
+        obs = env.observe(VesselState(eta=eta, nu=jnp.zeros(3, jnp.float32)))
+        return obs[_POSE_OBSTACLE]
+
+    def to_observation(x):
+        x = jnp.asarray(x, jnp.float32)
+        eta = _pose(berth, x[..., 0], x[..., 1], x[..., 2], jnp)
+        obstacle = jax.vmap(obstacle_at)(eta.reshape(-1, 3)).reshape(eta.shape[:-1] + (2,))
+        return jnp.concatenate([x[..., :3], obstacle, x[..., 3:]], -1)
+
+    return to_observation
+
+
+def pose_view_from_observation(obs):
+    """The env's observations (..., 8) -> pose-view points (..., 6): d_obs, ψ̃_obs dropped."""
+    obs = jnp.asarray(obs)
+    return jnp.concatenate([obs[..., :_POSE_OBSTACLE.start], obs[..., _POSE_OBSTACLE.stop:]], -1)
+
+
+_CLEARANCE_CACHE: dict = {}
+
+
+def docking_pose_clearance(env, x):
+    """Whether the hull is clear of walls, quay and obstacles at pose-view points x (..., 6)
+    (only x̃, ỹ, ψ̃ are read; velocities do not matter). Jit-able; jitted once per env.
+
+    The rule is :meth:`DockingEnv.status`'s collision rule at the pose η of x̃, ỹ, ψ̃: not
+    clear where d_obs <= ``collision_distance``, the vessel's origin is outside the basin or
+    the pose is not finite. It adds one case the env's rule misses because d_obs is the
+    distance to an obstacle's outline: a hull lying wholly inside an obstacle rectangle (the
+    3 m × 0.72 m hull fits inside the 1.7 m × 5 m moored vessel). A rolled-out vessel never
+    gets there without touching the outline first (a collision, ending the episode), but a
+    counterfactual's pose can.
+
+    Returns (clearance (...,) m, clear (...,) bool): the clearance is d_obs where the hull is
+    in open water, 0 where it is inside an obstacle or outside the basin, NaN where the pose
+    is not finite."""
+    key = id(env)
+    if key not in _CLEARANCE_CACHE:
+        _CLEARANCE_CACHE[key] = (env, jax.jit(_clearance_program(env)))
+    return _CLEARANCE_CACHE[key][1](x)
+
+
+def _clearance_program(env):
+    berth = jnp.asarray(env.berth, jnp.float32)
+    corners = jnp.asarray(env.corners)
+    rectangles = jnp.asarray(np.asarray(env.harbour["obstacles"], np.float32).reshape(-1, 4))
+    basin_lower, basin_upper = jnp.asarray(env.basin_lower), jnp.asarray(env.basin_upper)
+    collision_distance = env.collision_distance
+
+    def one(eta):
+        d_obs, _ = env.nearest_obstacle(eta)
+        hull = hull_in_world(corners, eta)                                  # (4, 2)
+        # A hull corner strictly inside a rectangle: with no edge crossing its outline
+        # (d_obs > 0) the whole hull is inside it.
+        inside = jnp.any((hull[:, None, 0] > rectangles[None, :, 0]) & (hull[:, None, 0] < rectangles[None, :, 2])
+                         & (hull[:, None, 1] > rectangles[None, :, 1]) & (hull[:, None, 1] < rectangles[None, :, 3]))
+        outside = jnp.any(eta[:2] < basin_lower) | jnp.any(eta[:2] > basin_upper)
+        finite = jnp.all(jnp.isfinite(eta))
+        clear = ~((d_obs <= collision_distance) | outside | inside) & finite
+        clearance = jnp.where(inside | outside, 0.0, d_obs)
+        return jnp.where(finite, clearance, jnp.nan), clear
+
+    def program(x):
+        x = jnp.asarray(x, jnp.float32)
+        eta = _pose(berth, x[..., 0], x[..., 1], x[..., 2], jnp)
+        clearance, clear = jax.vmap(one)(eta.reshape(-1, 3))
+        shape = eta.shape[:-1]
+        return clearance.reshape(shape), clear.reshape(shape)
+
+    return program
+
+
+__all__ = ["DOCKING_POSE_TOLERANCE", "DockingPose", "POSE_VIEW_NAMES", "POSE_VIEW_UNITS",
+           "docking_obstacle_observations", "docking_pose", "docking_pose_clearance",
+           "docking_pose_feasibility", "pose_view_from_observation", "pose_view_to_observation"]
