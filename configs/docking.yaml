@@ -67,15 +67,18 @@ ppo:                         # keyword arguments of brax.training.agents.ppo.tra
 evaluation:
   episodes: 500              # from the start distribution; same starts for the random policy
   seed: 12345
-surrogate:                   # scripts/fit_docking_surrogate.py (lmtcfe_jax/policies/docking/surrogate.npz)
+surrogate:                   # scripts/fit_docking_surrogate.py (lmtcfe_jax/policies/docking/surrogate.npz, surrogate_pose.npz)
+  views: [obs, pose]         # one tree per feature view (lmtcfe_jax.views), same settings
   max_leaves: 312
   seed: 0
   rounds: 2                  # refinement rounds (states where the tree is worst)
   samples_per_round: 40000   # on-policy observations (episodes up to docking or collision)
   holdout: 20000
-  estimator:                 # LinearModelTreeRegressor keyword arguments
-    feature_groups: [[0, 1, 2], [3, 4], [5, 6, 7]]   # berth pose, obstacle, velocities
+  estimator:                 # LinearModelTreeRegressor keyword arguments (but feature_groups)
     min_samples_leaf: 50
+  feature_groups:            # the estimator's, per view
+    obs: [[0, 1, 2], [3, 4], [5, 6, 7]]   # berth pose, obstacle, velocities
+    pose: [[0, 1, 2], [3, 4, 5]]          # berth pose, velocities
 explain:                     # `lmtcfe explain docking [--config configs/docking.yaml]`: the embedded defaults
   states: 10000              # on-policy observations explained in one call
   mode: contrast             # contrast | target

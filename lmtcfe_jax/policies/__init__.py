@@ -9,8 +9,9 @@ u, v, r) to the 5 thruster commands (B, 5) = (F_bow N, F_port N, α_port rad, F_
 α_stbd rad), ``(14, 25, π/2, 25, π/2) · tanh(mean)``.
 ``load_surrogate("pendulum", view)`` is the linear model tree of
 ``scripts/fit_pendulum_surrogate.py`` in feature view ``view`` (see :mod:`lmtcfe_jax.views`)
-and its metadata (fidelity report, feature names, ...); ``load_surrogate("docking")`` the
-312-leaf tree of ``scripts/fit_docking_surrogate.py`` (8 observations -> 5 commands).
+and its metadata (fidelity report, feature names, ...); ``load_surrogate("docking", view)``
+the 312-leaf tree of ``scripts/fit_docking_surrogate.py`` in view ``obs`` (the default: the 8
+observations -> 5 commands) or ``pose`` (x̃, ỹ, ψ̃, u, v, r -> 5 commands).
 """
 
 from __future__ import annotations
@@ -38,13 +39,15 @@ def policy_path(name: str) -> Path:
     return _dir(name) / "policy.npz"
 
 
-_SINGLE_SURROGATE = {"docking": "obs"}   # envs with one shipped surrogate (surrogate.npz)
+# Envs whose default-view surrogate is surrogate.npz, unsuffixed (docking's first surrogate
+# was its only one; its other views are surrogate_<view>.npz).
+_UNSUFFIXED_VIEW = {"docking": "obs"}
 
 
 def surrogate_path(name: str, view: str | None = None) -> Path:
-    """``surrogate_<view>.npz`` (pendulum, default view xy), or ``surrogate.npz`` for an env
-    with a single surrogate in its default view (docking, view ``obs``)."""
-    if name in _SINGLE_SURROGATE and view in (None, _SINGLE_SURROGATE[name]):
+    """``surrogate_<view>.npz`` (pendulum, default view xy; docking's view pose), or
+    ``surrogate.npz`` for docking's default view ``obs``."""
+    if name in _UNSUFFIXED_VIEW and view in (None, _UNSUFFIXED_VIEW[name]):
         return _dir(name) / "surrogate.npz"
     return _dir(name) / f"surrogate_{'xy' if view is None else view}.npz"
 
@@ -69,11 +72,13 @@ def load_evaluation(name: str = "pendulum") -> dict[str, Any]:
 
 def load_surrogate(name: str = "pendulum", view: str | None = None):
     """(FlatTree, metadata) of the shipped surrogate of policy ``name`` in feature view
-    ``view`` (default: pendulum ``xy``; docking its one surrogate, view ``obs``)."""
+    ``view`` (default: pendulum ``xy``, docking ``obs``)."""
     from lmtcfe_jax.tree import FlatTree
     path = surrogate_path(name, view)
     if not path.exists():
         known = sorted(p.stem.removeprefix("surrogate_") for p in _dir(name).glob("surrogate_*.npz"))
+        if name in _UNSUFFIXED_VIEW and (_dir(name) / "surrogate.npz").exists():
+            known = sorted(known + [_UNSUFFIXED_VIEW[name]])
         raise ValueError(f"no shipped surrogate of {name!r} in view {view!r}; shipped views: {known}")
     return FlatTree.load(path), FlatTree.load_metadata(path)
 
