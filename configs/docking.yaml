@@ -81,7 +81,12 @@ surrogate:                   # scripts/fit_docking_surrogate.py (lmtcfe_jax/poli
     pose: [[0, 1, 2], [3, 4, 5]]          # berth pose, velocities
 explain:                     # `lmtcfe explain docking [--config configs/docking.yaml]`: the embedded defaults
   states: 10000              # on-policy observations explained in one call
-  mode: contrast             # contrast | target
+  mode: contrast             # contrast | target | change
+  min_change: null           # change mode: the least change of the commands (one number, or 5: N, N, rad, N, rad)
+  change_direction: either   # change mode: either | up | down (or one per command)
+  support: leaf              # leaf | data (counterfactuals only where the surrogate saw fitting data)
+  support_margin: 0.0        # feature scales the data support is widened by
+  min_support: 1             # leaves of fewer fitting samples are no candidates
   target: null               # 5 commands (N, N, rad, N, rad); null: each state's own command
   target_action: 0           # ... with this action shifted (0 F_bow, 1 F_port, 2 alpha_port, 3 F_stbd, 4 alpha_stbd)
   target_shift: 5.0          # ... by this much in its unit (minus it where plus leaves the thruster's range)

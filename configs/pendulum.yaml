@@ -37,21 +37,27 @@ surrogate:                   # scripts/fit_pendulum_surrogate.py
   holdout: 10000
   seed: 0
 explain:                     # `lmtcfe explain pendulum [--config configs/pendulum.yaml]`: the embedded defaults
-  view: xy                   # xy: (cos θ, sin θ, θ̇) | theta: (θ, θ̇)
+  view: theta                # theta: (θ, θ̇), every point a real state | xy: (cos θ, sin θ, θ̇)
   states: 10000              # on-policy states explained in one call
-  mode: contrast             # contrast ("what if") | target ("why not Y")
+  mode: change               # change: the smallest change of state after which the torque moves by min_change
+                             # | contrast: the paper's "what if" objective | target: "why not Y"
+  min_change: 0.5            # N·m: change mode's least change of the torque
+  change_direction: either   # either | up | down
+  support: data              # data: counterfactuals only where the surrogate saw fitting data | leaf: anywhere in a leaf
+  support_margin: 0.0        # feature scales the data support is widened by
+  min_support: 1             # leaves of fewer fitting samples are no candidates
   target: null               # target torque(s) N·m; null: each state's own torque + target_shift
   target_shift: 0.5          # N·m (minus where plus would leave ±2 N·m)
   target_tolerance: 0.05     # in output scales, for "target met"
   feasibility: auto          # auto (circle in xy, none in theta) | none | circle (x²+y²=1 at every solver step)
-  output_bounds: null        # [lower, upper] N·m on the surrogate at x_cf, e.g. [-2, 2] (slower)
+  output_bounds: [-2.0, 2.0] # [lower, upper] N·m on the surrogate at x_cf: the actuator's range; null: unbounded
   num_explanations: 1
   candidates: all            # all | number of leaves from the tree ordering
   alpha: 1.0
   beta: 1.0
   sparsity: 0.0
-  correction_rounds: 0      # Gauss-Newton rounds on the black box in each counterfactual's leaf (4 helps)
-  target_rounds: 0          # target mode: trust-region rounds for counterfactuals still missing the target (16 helps)
+  correction_rounds: 4       # Gauss-Newton rounds on the black box in each counterfactual's leaf
+  target_rounds: auto        # trust-region rounds for counterfactuals the policy does not confirm (auto: 8 in change and target mode)
   seed: 0                    # of the on-policy rollouts
   episode_length: 200
   policy: null               # policy file; null: the shipped one

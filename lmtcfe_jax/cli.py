@@ -1,6 +1,7 @@
 """``lmtcfe``: the command line.
 
-    lmtcfe explain [pendulum|docking|synthetic] [--states N] [--mode contrast|target] [--target Y ...]
+    lmtcfe explain [pendulum|docking|synthetic] [--states N] [--mode change|contrast|target]
+                   [--min-change D ...] [--support leaf|data] [--target Y ...]
                    [--view xy|theta] [--feasibility auto|none|circle] [--immutable-obstacle]
                    [--config FILE]
                    [--set KEY=VALUE ...] [--out DIR]
@@ -44,7 +45,7 @@ from lmtcfe_jax import apps
 from lmtcfe_jax.apps import ConfigError
 
 # Options of ``lmtcfe explain`` and the setting each one sets.
-_OPTIONS = ("states", "mode", "target", "view", "feasibility", "immutable_obstacle",
+_OPTIONS = ("states", "mode", "min_change", "support", "target", "view", "feasibility", "immutable_obstacle",
             "num_explanations", "candidates", "alpha", "beta", "sparsity", "seed", "examples", "out")
 
 
@@ -101,7 +102,15 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="any setting, the value read as YAML (repeatable)")
     ex.add_argument("--states", type=int, help="number of states explained")
-    ex.add_argument("--mode", choices=["contrast", "target"])
+    ex.add_argument("--mode", choices=list(apps.MODES),
+                    help="change: the smallest change of state after which the controller acts "
+                         "differently by at least --min-change (the default); contrast: the paper's "
+                         "'what if' objective; target: 'why not Y'")
+    ex.add_argument("--min-change", dest="min_change", type=float, nargs="+", metavar="D",
+                    help="change mode: the least change of the output(s), in their units "
+                         "(one number, or one per output)")
+    ex.add_argument("--support", choices=["leaf", "data"],
+                    help="data: counterfactuals only where the surrogate saw fitting data")
     ex.add_argument("--target", type=float, nargs="+",
                     help="target outputs Y (target mode); pendulum default: each state's own "
                          "torque + target_shift; docking (5 numbers: F_bow N, F_port N, "
@@ -217,7 +226,7 @@ def _run(app, config: dict, progress: _Progress) -> int:
 
     summary = summarise(result, elapsed, first_call, feature_names=job.feature_names,
                         feature_units=job.feature_units, output_names=job.output_names,
-                        output_units=job.output_units)
+                        output_units=job.output_units, feature_scale=np.asarray(job.tree.feature_scale))
     summary = {"application": app.name, "mode": kwargs["mode"], "devices": devices, **summary}
     if job.summary_extra is not None:
         summary.update(job.summary_extra(result))

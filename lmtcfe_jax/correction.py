@@ -126,8 +126,9 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
         leaf = jnp.concatenate([leaf, leaf[:, :1]], axis=1)
 
         def target_round(state, _):
-            # The band as output bounds (unless output bounds are given), and a trust
-            # region around each point over the whole input box in place of the leaf box.
+            # Target mode: the band as output bounds (unless output bounds are given);
+            # change mode: the asked change. A trust region around each point over the
+            # whole input box in place of the leaf box.
             # Skipped where every state has a point that meets its target.
             carry, radius = state
             missed = miss(carry[1]) > 0
@@ -136,7 +137,7 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
             def run(_):
                 problem, curvature = linearised(sub_all, *carry[:2], valid_all)
                 reach = radius[..., None] / wts.feature
-                e_lower, e_upper = (problem.e_lower, problem.e_upper) if output_bounded else (
+                e_lower, e_upper = (problem.e_lower, problem.e_upper) if output_bounded or options.mode == "change" else (
                     jnp.maximum(problem.e_lower, -band), jnp.minimum(problem.e_upper, band))
                 problem = tightened(problem._replace(lower=jnp.clip(carry[0] - reach, lo_in, hi_in),
                                                       upper=jnp.clip(carry[0] + reach, lo_in, hi_in),

@@ -166,11 +166,13 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         correction of the surrogate's error where it matters. ``objective`` is then no
         longer the tree's optimum; the k explanations are ordered by
         ``objective_black_box``.
-      target_rounds: target mode with a black box: rounds, after the correction rounds,
-        for the counterfactuals whose black box still misses the target (``target_met``
-        False). Each solves the black box's linearisation at x_cf with the target band
-        (target +- 0.9 ``target_tolerance`` output scales, or the output bounds) as hard
-        bounds, in a trust region around x_cf over the input box (0.1 feature scales each
+      target_rounds: target or change mode with a black box: rounds, after the correction
+        rounds, for the counterfactuals whose black box still misses the target
+        (``target_met`` False) or does not show the asked change (``change_met`` False).
+        Each solves the black box's linearisation at x_cf with the target band (target +-
+        0.9 ``target_tolerance`` output scales, or the output bounds) as hard bounds, or
+        with the asked change (aiming 5% past it), in a trust region around x_cf over the
+        input box (0.1 feature scales each
         way at first, doubled after a round that helps, halved after one that does not),
         so a counterfactual may leave its leaf (``leaf`` is then where it lies, and k
         explanations may share one). Throughout the correction, a point meeting the
@@ -245,9 +247,10 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
             functools.partial(correction, rounds=options.correction_rounds, target_rounds=0),
             (x, r, x_cf, leaf, valid, y_cf_bb), options.state_chunk)
     if options.target_rounds:
-        # Only the states with no explanation meeting the target, gathered into small
+        # Only the states with no explanation meeting the target (or showing the asked
+        # change), gathered into small
         # chunks (a round is skipped in a chunk once all its targets are met).
-        met = requirement_miss(y_cf_bb, target, cons, options, output_scale) == 0
+        met = requirement_miss(y_cf_bb, r, cons, options, output_scale) == 0
         missed = jnp.any(valid, axis=1) & ~jnp.any(valid & met, axis=1)
         x_cf, leaf, valid, y_cf_bb = map_selected_chunks(
             functools.partial(correction, rounds=0, target_rounds=options.target_rounds),

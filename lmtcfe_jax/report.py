@@ -7,14 +7,20 @@ import numpy as np
 from lmtcfe_jax.explain import Explanation, Status
 
 
+DISTINCT_RESOLUTION = 1e-3   # feature scales: points closer than this count as one
+
+
 def summarise(result: Explanation, seconds: float, first_call_seconds: float | None = None, *,
               feature_names=None, feature_units=None, output_names=None,
-              output_units=None) -> dict:
+              output_units=None, feature_scale=None) -> dict:
     """Headline figures of an Explanation (best explanation per state) as a JSON-ready dict:
-    speed, statuses (and the share not OK), objective, mean |dx| per feature, fidelity gap
-    per output, target validity (target mode) or the share whose black-box output moved
-    the way the tree predicted (contrast mode). Names and units label the per-feature and
-    per-output figures (``mean_abs_dx_by_feature``, ``mean_fidelity_gap_by_output``)."""
+    speed, statuses (and the share not OK), objective, mean |dx| per feature, features
+    changed, fidelity gap per output, the share in data support, validity by the black box
+    (``valid_by_black_box_share``: change mode the asked change shown, target mode the target
+    met, contrast mode the black box moving as the tree says) and, with ``feature_scale``
+    (m,), the median L1 distance in feature scales and the distinct counterfactuals per
+    distinct state (points within ``DISTINCT_RESOLUTION`` feature scales count as one).
+    Names and units label the per-feature and per-output figures."""
     num_states = int(result.status.shape[0])
     status = np.bincount(np.asarray(result.status), minlength=len(Status))
     valid = np.asarray(result.valid[:, 0])
@@ -40,21 +46,43 @@ def summarise(result: Explanation, seconds: float, first_call_seconds: float | N
         summary["mean_objective"] = round(float(np.asarray(result.objective[:, 0])[valid].mean()), 6)
         summary["mean_abs_dx"] = np.asarray(dx.mean(axis=0), np.float64).round(5).tolist()
         summary["mean_abs_dx_by_feature"] = dict(zip(feature_names, summary["mean_abs_dx"]))
-        summary["mean_features_changed"] = round(float(np.asarray(result.changed[:, 0])[valid].sum(axis=1).mean()), 4)
+        changed = np.asarray(result.changed[:, 0])[valid].sum(axis=1)
+        summary["mean_features_changed"] = round(float(changed.mean()), 4)
+        summary["median_features_changed"] = float(np.median(changed))
         if result.fidelity_gap is not None:
             gap = np.asarray(result.fidelity_gap[:, 0], np.float64)[valid]
             summary["mean_fidelity_gap"] = gap.mean(axis=0).round(5).tolist()
+            summary["median_fidelity_gap"] = np.median(gap, axis=0).round(5).tolist()
             summary["max_fidelity_gap"] = gap.max(axis=0).round(5).tolist()
             summary["mean_fidelity_gap_by_output"] = dict(zip(output_names, summary["mean_fidelity_gap"]))
+        if result.in_support is not None:
+            summary["in_support_share"] = round(float(np.asarray(result.in_support[:, 0])[valid].mean()), 4)
         if result.target_met is not None:
             summary["target_met_share"] = round(float(np.asarray(result.target_met[:, 0])[valid].mean()), 4)
-        if result.target is None and result.y_cf_black_box is not None:
+            summary["valid_by_black_box_share"] = summary["target_met_share"]
+        if result.change_met is not None:
+            summary["change_met_share"] = round(float(np.asarray(result.change_met[:, 0])[valid].mean()), 4)
+            summary["valid_by_black_box_share"] = summary["change_met_share"]
+        if result.target is None and result.change_met is None and result.y_cf_black_box is not None:
             y = np.asarray(result.reference_output, np.float64)[valid]
             d_tree = np.asarray(result.y_cf_tree[:, 0], np.float64)[valid] - y
             d_bb = np.asarray(result.y_cf_black_box[:, 0], np.float64)[valid] - y
             agree = np.all((np.sign(d_tree) == np.sign(d_bb)) | (np.abs(d_tree) < 1e-6), axis=1)
             summary["same_direction_share"] = round(float(agree.mean()), 4)
+            summary["valid_by_black_box_share"] = summary["same_direction_share"]
+        if feature_scale is not None:
+            scale = np.asarray(feature_scale, np.float64)
+            summary["median_l1_feature_scales"] = round(float(np.median((dx / scale).sum(axis=1))), 5)
+            states = np.asarray(result.states, np.float64)[valid]
+            summary["distinct_states"] = _distinct(states, scale)
+            summary["distinct_counterfactuals"] = _distinct(np.asarray(result.x_cf[:, 0], np.float64)[valid], scale)
+            summary["distinct_share"] = round(summary["distinct_counterfactuals"] / summary["distinct_states"], 4)
     return summary
+
+
+def _distinct(points, scale) -> int:
+    """Points (B, m) that differ by at least DISTINCT_RESOLUTION feature scales."""
+    return int(np.unique(np.round(points / (DISTINCT_RESOLUTION * scale)), axis=0).shape[0])
 
 
 def format_summary(summary: dict) -> str:
@@ -71,18 +99,28 @@ def format_summary(summary: dict) -> str:
                  + f" (not ok: {100 * summary['share_not_ok']:.2f}%)"))
     if "target_met_share" in summary:
         rows.append(("valid: target met by the black box", f"{100 * summary['target_met_share']:.2f}% of explained"))
+    if "change_met_share" in summary:
+        rows.append(("valid: the black box shows the change", f"{100 * summary['change_met_share']:.2f}% of explained"))
     if "same_direction_share" in summary:
         rows.append(("valid: black box moves as the tree says",
                      f"{100 * summary['same_direction_share']:.2f}% of explained"))
     if "mean_fidelity_gap_by_output" in summary:
         rows.append(("fidelity gap |tree - black box| at x_cf", ", ".join(
-            f"{k} mean {v:.4g}{_unit(out_units.get(k, ''))} (max {mx:.3g})"
-            for (k, v), mx in zip(summary["mean_fidelity_gap_by_output"].items(),
-                                  summary["max_fidelity_gap"]))))
+            f"{k} median {md:.3g}, mean {v:.3g}{_unit(out_units.get(k, ''))} (max {mx:.3g})"
+            for (k, v), md, mx in zip(summary["mean_fidelity_gap_by_output"].items(),
+                                      summary["median_fidelity_gap"], summary["max_fidelity_gap"]))))
+    if "in_support_share" in summary:
+        rows.append(("in the surrogate's data support", f"{100 * summary['in_support_share']:.2f}% of explained"))
     if "mean_abs_dx_by_feature" in summary:
         rows.append(("mean |dx|", ", ".join(f"{k} {v:.4g}{_unit(units.get(k, ''))}"
                                             for k, v in summary["mean_abs_dx_by_feature"].items())))
-        rows.append(("mean features changed", f"{summary['mean_features_changed']:.3g}"))
+        rows.append(("features changed", f"median {summary['median_features_changed']:g}, "
+                                         f"mean {summary['mean_features_changed']:.3g}"))
+    if "median_l1_feature_scales" in summary:
+        rows.append(("L1 distance (feature scales)", f"median {summary['median_l1_feature_scales']:.3g}"))
+        rows.append(("distinct counterfactuals / distinct states",
+                     f"{summary['distinct_counterfactuals']:,} / {summary['distinct_states']:,} "
+                     f"({100 * summary['distinct_share']:.1f}%)"))
     if "feasible_share" in summary and "feasible_label" in summary:
         share = summary["feasible_share"]
         rows.append((f"feasible: {summary['feasible_label']}",
@@ -117,7 +155,13 @@ def describe(result: Explanation, i: int, rank: int = 0, feature_names=None, out
     effects = [f"{output_names[o]} would have been {abs(y_cf[o] - y[o]):.3g}{_unit(output_units[o])} "
                f"{'higher' if y_cf[o] > y[o] else 'lower'} ({y[o]:.3g} -> {y_cf[o]:.3g})"
                for o in range(y.shape[0])]
-    return f"state {i}: had " + " and ".join(causes) + ", " + ", ".join(effects) + "."
+    text = f"state {i}: had " + " and ".join(causes) + ", " + ", ".join(effects) + "."
+    confirmed = result.change_met if result.change_met is not None else result.target_met
+    if confirmed is not None and not bool(confirmed[i, rank]):
+        text += (" The black box does not confirm it: the tree predicts "
+                 + ", ".join(f"{output_names[o]} {float(result.y_cf_tree[i, rank, o]):.3g}"
+                             for o in range(y.shape[0])) + ".")
+    return text
 
 
 def _unit(unit: str) -> str:

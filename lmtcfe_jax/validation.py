@@ -91,9 +91,10 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
     if correction_rounds and black_box is None:
         raise ValueError("correction_rounds corrects the surrogate with the black box: pass black_box")
     target_rounds = _count("target_rounds", target_rounds)
-    if target_rounds and (mode != "target" or black_box is None or target_band):
-        raise ValueError("target_rounds moves counterfactuals to the black box's target: "
-                         "pass mode='target' (without target_band) and black_box")
+    if target_rounds and (mode not in ("target", "change") or black_box is None or target_band):
+        raise ValueError("target_rounds moves counterfactuals until the black box meets the target or "
+                         "shows the asked change: pass mode='target' (without target_band) or "
+                         "mode='change', and black_box")
 
     in_lower, in_upper = _bounds("input_bounds", input_bounds, m, tree.data_lower, tree.data_upper)
     if mode == "contrast" and is_concrete(in_lower) and not (

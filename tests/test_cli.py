@@ -39,29 +39,59 @@ def test_cli_rejects_unknown_config_keys(tmp_path):
 
 
 # ------------------------------------------------------------------------------ pendulum
-def test_pendulum_is_the_default_application_xy_contrast(tmp_path, capsys):
-    out = tmp_path / "xy"
+def test_pendulum_is_the_default_application_theta_change_mode(tmp_path, capsys):
+    """The default job: change mode in the theta view with data support; the summary's
+    quality fields agree with the arrays written."""
+    out = tmp_path / "default"
     assert cli_main(["explain", "--states", "64", "--examples", "2", "--out", str(out),
                      "--no-progress", "--set", "figure_states=3"]) == 0
     printed = capsys.readouterr().out
-    assert "view xy" in printed and "states/s" in printed and "feasible" in printed
+    assert "view theta" in printed and "change mode" in printed and "states/s" in printed
     assert "the torque would have been" in printed and "N·m" in printed
+    assert "shows the change" in printed and "distinct counterfactuals" in printed
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["application"] == "pendulum" and summary["view"] == "xy"
+    assert summary["application"] == "pendulum" and summary["view"] == "theta" and summary["mode"] == "change"
     assert summary["states"] == 64 and sum(summary["status"].values()) == 64
-    assert summary["feasibility"] == "circle" and summary["feasible_share"] == 1.0
+    assert summary["feasible_share"] == 1.0
+    assert summary["settings"]["support"] == "data" and summary["settings"]["min_change"] == 0.5
+    for key in ("first_call_s", "states_per_s", "share_not_ok", "median_fidelity_gap", "change_met_share",
+                "valid_by_black_box_share", "in_support_share", "median_features_changed",
+                "median_l1_feature_scales", "distinct_counterfactuals", "distinct_states", "fidelity"):
+        assert key in summary, key
+    with np.load(out / "results.npz", allow_pickle=False) as arrays:
+        valid = arrays["valid"][:, 0]
+        assert arrays["x_cf"].shape == (64, 1, 2) and arrays["states"].shape == (64, 2)
+        assert summary["change_met_share"] == round(float(arrays["change_met"][:, 0][valid].mean()), 4)
+        assert summary["in_support_share"] == round(float(arrays["in_support"][:, 0][valid].mean()), 4)
+        assert summary["median_features_changed"] == float(np.median(arrays["changed"][:, 0][valid].sum(1)))
+        gap = np.median(arrays["fidelity_gap"][:, 0, 0][valid])
+        assert summary["median_fidelity_gap"][0] == pytest.approx(gap, abs=1e-5)
+        # the asked change of the torque (0.5 N·m), under the policy, where it is confirmed
+        moved = np.abs(arrays["y_cf_black_box"][:, 0, 0] - arrays["reference_output"][:, 0])
+        assert np.all(moved[arrays["change_met"][:, 0]] >= 0.5 - 1e-5)
+        assert summary["distinct_counterfactuals"] <= summary["distinct_states"] <= int(valid.sum())
+    assert (out / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pendulum_paper_objective_xy_view(tmp_path, capsys):
+    """The paper's objective is one setting away (--mode contrast), here in the xy view on
+    the unit circle."""
+    out = tmp_path / "xy"
+    assert cli_main(["explain", "--states", "64", "--examples", "2", "--out", str(out), "--view", "xy",
+                     "--mode", "contrast", "--no-progress", "--set", "figure_states=0"]) == 0
+    printed = capsys.readouterr().out
+    assert "view xy" in printed and "contrast mode" in printed and "feasible" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["view"] == "xy" and summary["feasibility"] == "circle" and summary["feasible_share"] == 1.0
     assert set(summary["mean_abs_dx_by_feature"]) == {"cos_theta", "sin_theta", "theta_dot"}
     assert summary["feature_units"] == ["", "", "rad/s"] and summary["output_units"] == ["N·m"]
-    for key in ("first_call_s", "states_per_s", "share_not_ok", "mean_fidelity_gap",
-                "same_direction_share", "fidelity"):
-        assert key in summary, key
+    assert "same_direction_share" in summary and "mean_fidelity_gap" in summary
     with np.load(out / "results.npz", allow_pickle=False) as arrays:
         assert arrays["x_cf"].shape == (64, 1, 3) and arrays["states"].shape == (64, 3)
         res = arrays["feasibility_residual"][:, 0][arrays["valid"][:, 0]]
         assert np.all(res <= 1e-3)
         # on-policy states lie on the unit circle
         assert np.allclose((arrays["states"][:, :2] ** 2).sum(1), 1.0, atol=1e-5)
-    assert (out / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_pendulum_theta_target_mode(tmp_path, capsys):
@@ -143,7 +173,7 @@ def test_shipped_config_explain_section_is_the_embedded_default():
     ("view: theta\nfeasibility: circle\n", "circle' needs the xy view"),
     ("output_bounds: [2, -2]\n", "output_bounds: lower 2.0 exceeds upper"),
     ("alpha: -1\n", "alpha: expected a number >= 0"),
-    ("target_rounds: 16\n", "target_rounds moves counterfactuals to the target: set mode=target"),
+    ("mode: contrast\ntarget_rounds: 16\n", "target_rounds moves counterfactuals .* set mode=target or mode=change"),
     ("mode: target\ntarget_rounds: -1\n", "target_rounds: expected an integer >= 0"),
 ])
 def test_pendulum_bad_config_gives_a_clear_error(tmp_path, text, message):

@@ -188,6 +188,31 @@ def test_change_mode_with_a_black_box_reports_what_the_black_box_does():
     assert np.mean(np.asarray(result.change_met[ok, 0])) > 0.8
 
 
+def test_target_rounds_in_change_mode_confirm_the_change_with_the_black_box():
+    """Trust-region rounds take the counterfactuals the black box does not confirm out of
+    their leaf until it shows the change; each confirmed point really shows it, and a
+    state's result is the same alone as in its batch."""
+    f = make_function(3, 2, 7)
+    tree = fit_tree(f, 3, 4, num_samples=3000, seed=7)   # coarse: often wrong about the change
+    states = np.random.default_rng(8).uniform(tree.data_lower, tree.data_upper, (64, 3)).astype(np.float32)
+    delta = 0.3 * np.asarray(tree.output_scale)
+    kwargs = dict(mode="change", min_change=delta, black_box=f, correction_rounds=0)
+    before = explain(tree, states, **kwargs)
+    after = explain(tree, states, target_rounds=6, **kwargs)
+    ok = np.asarray(after.valid[:, 0])
+    met_before = np.asarray(before.change_met[:, 0]).sum()
+    met = np.asarray(after.change_met[:, 0])
+    assert met.sum() > met_before and met.sum() >= 0.95 * ok.sum()
+    y_cf = np.asarray(f(np.nan_to_num(np.asarray(after.x_cf[:, 0]))))
+    moved = np.abs(y_cf - np.asarray(f(states)))
+    assert np.all(np.any(moved[met] >= delta * (1 - 1e-5), axis=1))
+    # points that left their leaf report the leaf they lie in
+    np.testing.assert_array_equal(np.asarray(after.leaf[ok, 0]),
+                                  np.asarray(tree.apply(np.asarray(after.x_cf[ok, 0]))))
+    alone = explain(tree, states[5:6], target_rounds=6, **kwargs)
+    np.testing.assert_allclose(np.asarray(alone.x_cf), np.asarray(after.x_cf[5:6]), rtol=1e-6, atol=1e-6)
+
+
 def test_change_direction_and_outputs_are_respected():
     tree = _tree(3, 2, 16, 9)
     states = np.random.default_rng(9).uniform(tree.data_lower, tree.data_upper, (40, 3)).astype(np.float32)

@@ -323,12 +323,19 @@ def test_format_1_file_loads_with_one_warning_and_an_unknown_support(tmp_path, d
         FlatTree.load(tmp_path / "new.npz")
 
 
-@pytest.mark.parametrize("name, view", [("pendulum", "xy"), ("pendulum", "theta"), ("docking", None)])
-def test_shipped_format_1_trees_load_valid_with_the_warning(name, view):
-    with pytest.warns(FlatTreeFormatWarning, match="format 1"):
+@pytest.mark.parametrize("name, view", [("pendulum", "xy"), ("pendulum", "theta"), ("docking", None),
+                                        ("docking", "pose")])
+def test_shipped_trees_are_current_format_with_their_data_support(name, view):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         tree = FlatTree.load(policies.surrogate_path(name, view))
     tree.validate()
-    assert np.all(np.asarray(tree.support_count) == -1)
+    count = np.asarray(tree.support_count)
+    assert np.all(count >= 1)
+    lower, upper = np.asarray(tree.support_lower), np.asarray(tree.support_upper)
+    assert np.all(lower <= upper)
+    # the data support lies in the leaf's box
+    assert np.all(lower >= np.asarray(tree.leaf_lower)) and np.all(upper <= np.asarray(tree.leaf_upper))
 
 
 # ------------------------------------------------------------------ validation

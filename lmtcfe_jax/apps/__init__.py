@@ -25,7 +25,7 @@ from lmtcfe_jax.apps.pendulum import (FEASIBLE_TOLERANCE, MAX_TORQUE, PENDULUM_D
                                       PENDULUM_FILE_SECTIONS, circle_feasibility, circle_residual,
                                       feasible_share, load_pendulum, on_policy_states, pendulum_sampler,
                                       pendulum_targets, prepare_pendulum)
-from lmtcfe_jax.apps.settings import ConfigError, Job, check_common, view_input_bounds
+from lmtcfe_jax.apps.settings import MODES, ConfigError, Job, check_common, view_input_bounds
 from lmtcfe_jax.apps.synthetic import SYNTHETIC_DEFAULTS, prepare_synthetic
 
 # The docking geometry of lmtcfe_jax.envs.docking_geometry, also importable from here.
@@ -69,7 +69,7 @@ def __getattr__(name: str):
     return getattr(docking_geometry, name)
 
 
-__all__ = ["APPLICATIONS", "Application", "ConfigError", "DEFAULT_APPLICATION", "DOCKING_DEFAULTS",
+__all__ = ["APPLICATIONS", "Application", "ConfigError", "MODES", "DEFAULT_APPLICATION", "DOCKING_DEFAULTS",
            "DOCKING_FILE_SECTIONS", "DOCKING_POSE_TOLERANCE", "DOCKING_ROLLOUT_STEPS", "DockingPose",
            "FEASIBLE_TOLERANCE", "Job", "MAX_TORQUE", "PENDULUM_DEFAULTS", "PENDULUM_FILE_SECTIONS",
            "SYNTHETIC_DEFAULTS", "check_common", "circle_feasibility", "circle_residual",

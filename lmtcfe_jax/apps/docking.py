@@ -24,6 +24,7 @@ from lmtcfe_jax.apps.settings import ConfigError, Job
 DOCKING_ROLLOUT_STEPS = 200   # on-policy rollouts: steps per episode at most
 
 DOCKING_DEFAULTS = {
+    **s.SEARCH_DEFAULTS,
     "states": 10000, "mode": "contrast", "target": None, "target_action": 0,
     "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False, "feasibility": "none",
     "output_bounds": None,

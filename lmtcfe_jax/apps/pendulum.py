@@ -1,9 +1,16 @@
 """The ``pendulum`` application (the default): the shipped PPO policy of Pendulum-v1 and
-its 220-leaf linear model tree in feature view ``xy`` (cos θ, sin θ, θ̇) or ``theta``
-(θ, θ̇); states visited by the policy in episodes from the reset distribution; every
-counterfactual verified by the policy; in the xy view the counterfactuals kept on the unit
-circle by :class:`lmtcfe_jax.feasibility.UnitCircle` (``feasibility: circle``). Target
-mode's default target is each state's own torque shifted by ``target_shift`` N·m.
+its 220-leaf linear model tree in feature view ``theta`` (θ, θ̇; the default, every point a
+real state) or ``xy`` (cos θ, sin θ, θ̇; counterfactuals kept on the unit circle by
+:class:`lmtcfe_jax.feasibility.UnitCircle` with ``feasibility: circle``); states visited by
+the policy in episodes from the reset distribution; every counterfactual verified by the
+policy.
+
+The defaults are the explanation a user should trust: change mode (the smallest change of
+state after which the policy's torque moves by ``min_change`` = 0.5 N·m), within the
+surrogate's data support, the tree's torque at x_cf within the actuator's ±2 N·m, and
+correction and trust-region rounds on the policy until it shows the change. The paper's
+objective is ``mode: contrast`` (with ``support: leaf``, ``output_bounds: null``, no rounds).
+Target mode's default target is each state's own torque shifted by ``target_shift`` N·m.
 Settings: the ``explain:`` section of ``configs/pendulum.yaml`` (:data:`PENDULUM_DEFAULTS`).
 """
 
@@ -20,9 +27,10 @@ FEASIBLE_TOLERANCE = 1e-3   # |x² + y² − 1| at or below this counts as on th
 MAX_TORQUE = 2.0
 
 PENDULUM_DEFAULTS = {
-    "view": "xy", "states": 10000, "mode": "contrast", "target": None, "target_shift": 0.5,
-    "target_tolerance": 0.05, "feasibility": "auto", "output_bounds": None, "num_explanations": 1,
-    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0, "target_rounds": 0,
+    "view": "theta", "states": 10000, "mode": "change", "min_change": 0.5, "change_direction": "either",
+    "support": "data", "support_margin": 0.0, "min_support": 1, "target": None, "target_shift": 0.5,
+    "target_tolerance": 0.05, "feasibility": "auto", "output_bounds": [-2.0, 2.0], "num_explanations": 1,
+    "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 4, "target_rounds": "auto",
     "seed": 0, "episode_length": 200, "policy": None, "surrogate": None, "examples": 3,
     "figure_states": 6, "out": "lmtcfe_out/pendulum_{view}_{mode}",
 }

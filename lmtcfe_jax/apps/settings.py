@@ -15,6 +15,15 @@ from lmtcfe_jax.explain import Explanation
 from lmtcfe_jax.tree import FlatTree
 
 
+MODES = ("change", "contrast", "target")
+CHANGE_DIRECTIONS = ("either", "up", "down")
+# The settings of the search every application has, with their defaults where an
+# application leaves them to the library's.
+AUTO_TARGET_ROUNDS = 8   # target_rounds "auto" in change and target mode
+SEARCH_DEFAULTS = {"min_change": None, "change_direction": "either", "support": "leaf",
+                   "support_margin": 0.0, "min_support": 1}
+
+
 class ConfigError(ValueError):
     """A setting with a wrong type or value (the message names the setting)."""
 
@@ -110,21 +119,55 @@ def _candidates(v):
     return integer("candidates", v, 1)
 
 
+def _min_change(v, mode):
+    """``min_change``: null, or a number > 0 (for every output) or a list of them (one per
+    output), in the outputs' units; change mode needs it."""
+    if v is None:
+        if mode == "change":
+            raise ConfigError("min_change: change mode needs the least change of the output(s), "
+                              "in their units (a number or one per output)")
+        return None
+    values = v if isinstance(v, (list, tuple)) else [v]
+    if not values:
+        raise ConfigError("min_change: expected a number > 0 or a list of them, got []")
+    numbers = [number("min_change", x, 0.0) for x in values]
+    if min(numbers) <= 0:
+        raise ConfigError(f"min_change: expected numbers > 0, got {v!r}")
+    return numbers[0] if len(numbers) == 1 else numbers   # one number: every output
+
+
+def _change_direction(v):
+    """``change_direction``: "either", "up" or "down", or a list of them (one per output)."""
+    values = v if isinstance(v, (list, tuple)) else [v]
+    for x in values:
+        choice("change_direction", x, CHANGE_DIRECTIONS)
+    return list(v) if isinstance(v, (list, tuple)) else v
+
+
 def check_common(config: dict) -> dict:
     """A copy of ``config`` with the settings every application has checked and converted
-    (states, mode, num_explanations, candidates, alpha, beta, sparsity, correction_rounds,
-    target_rounds, seed, examples, out); raises :class:`ConfigError` naming a bad one."""
+    (states, mode, min_change, change_direction, support, support_margin, min_support,
+    num_explanations, candidates, alpha, beta, sparsity, correction_rounds, target_rounds,
+    seed, examples, out); raises :class:`ConfigError` naming a bad one."""
     c = dict(config)
     c["states"] = integer("states", c["states"], 1)
-    c["mode"] = choice("mode", c["mode"], ("contrast", "target"))
+    c["mode"] = choice("mode", c["mode"], MODES)
     c["num_explanations"] = integer("num_explanations", c["num_explanations"], 1)
     c["candidates"] = _candidates(c["candidates"])
     for key in ("alpha", "beta", "sparsity"):
         c[key] = number(key, c[key], 0.0)
     c["correction_rounds"] = integer("correction_rounds", c["correction_rounds"], 0)
+    if c["target_rounds"] == "auto":   # rounds where the mode has a requirement to confirm
+        c["target_rounds"] = 0 if c["mode"] == "contrast" else AUTO_TARGET_ROUNDS
     c["target_rounds"] = integer("target_rounds", c["target_rounds"], 0)
-    if c["target_rounds"] and c["mode"] != "target":
-        raise ConfigError("target_rounds moves counterfactuals to the target: set mode=target")
+    if c["target_rounds"] and c["mode"] == "contrast":
+        raise ConfigError("target_rounds moves counterfactuals until the policy meets the target or "
+                          "shows the asked change: set mode=target or mode=change")
+    c["min_change"] = _min_change(c["min_change"], c["mode"])
+    c["change_direction"] = _change_direction(c["change_direction"])
+    c["support"] = choice("support", c["support"], ("leaf", "data"))
+    c["support_margin"] = number("support_margin", c["support_margin"], 0.0)
+    c["min_support"] = integer("min_support", c["min_support"], 0)
     c["seed"] = integer("seed", c["seed"], 0)
     c["examples"] = integer("examples", c["examples"], 0)
     c["out"] = optional_path("out", c["out"])
@@ -134,10 +177,14 @@ def check_common(config: dict) -> dict:
 # ------------------------------------------------------------------------ job pieces
 def explain_kwargs(c: dict, black_box) -> dict:
     """The options of :func:`lmtcfe_jax.explain` that checked common settings ``c`` give."""
-    return dict(mode=c["mode"], black_box=black_box, candidates=c["candidates"],
-                num_explanations=c["num_explanations"], alpha=c["alpha"], beta=c["beta"],
-                sparsity=c["sparsity"], correction_rounds=c["correction_rounds"],
-                target_rounds=c["target_rounds"])
+    kwargs = dict(mode=c["mode"], black_box=black_box, candidates=c["candidates"],
+                  num_explanations=c["num_explanations"], alpha=c["alpha"], beta=c["beta"],
+                  sparsity=c["sparsity"], correction_rounds=c["correction_rounds"],
+                  target_rounds=c["target_rounds"], support=c["support"],
+                  support_margin=c["support_margin"], min_support=c["min_support"])
+    if c["mode"] == "change":
+        kwargs.update(min_change=c["min_change"], change_direction=c["change_direction"])
+    return kwargs
 
 
 def view_input_bounds(view, tree):
@@ -181,6 +228,6 @@ def say(progress, text):
         progress(text)
 
 
-__all__ = ["ConfigError", "Job", "boolean", "check_common", "checked_surrogate", "choice",
+__all__ = ["CHANGE_DIRECTIONS", "ConfigError", "Job", "MODES", "SEARCH_DEFAULTS", "boolean", "check_common", "checked_surrogate", "choice",
            "explain_kwargs", "fidelity_report", "integer", "number", "optional_path", "say",
            "target", "view_input_bounds"]

@@ -14,6 +14,7 @@ from lmtcfe_jax.apps import settings as s
 from lmtcfe_jax.apps.settings import Job
 
 SYNTHETIC_DEFAULTS = {
+    **s.SEARCH_DEFAULTS,
     "features": 4, "outputs": 2, "leaves": 128, "fit_rounds": 2, "fit_samples": 20000,
     "states": 4096, "mode": "contrast", "target": None, "num_explanations": 1,
     "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0, "correction_rounds": 0, "target_rounds": 0,
