@@ -83,7 +83,7 @@ class App:
 
 # The application settings of the comparison: the pendulum in the paper's features and
 # both with their feasibility projection (kept apart from the plain library runs).
-SETTINGS = {"pendulum": {"view": "xy", "feasibility": "circle"}, "docking": {"feasibility": "pose"}}
+SETTINGS = {"pendulum": {"view": "xy", "feasibility": "circle"}, "docking": {"view": "obs", "feasibility": "pose"}}
 
 
 def application(name: str, num_states: int, seed: int = 0) -> App:

@@ -127,7 +127,7 @@ def main(argv=None):
     # The docking job's own settings; its one sampled state is not used.
     app = apps.get("docking")
     job = app.prepare({**app.defaults, "states": 1, "figure_states": 0, "seed": args.seed, "out": None})
-    env, _, policy, _, _ = apps.load_docking()
+    env, view, policy, _, _ = apps.load_docking(app.defaults["view"])
     sampler = apps.docking_sampler(policy, env)
     kwargs = job.explain_kwargs
     names = dict(feature_names=job.feature_names, feature_units=job.feature_units,
@@ -146,7 +146,7 @@ def main(argv=None):
     t_loop = time.perf_counter()
     for i in range(num_chunks):
         t = time.perf_counter()
-        states = sampler(jax.random.fold_in(key, i), args.chunk)
+        states = view.from_observation(sampler(jax.random.fold_in(key, i), args.chunk))
         t_sampled = time.perf_counter()
         result = jax.block_until_ready(explain(job.tree, states, **kwargs))
         t_explained = time.perf_counter()

@@ -80,30 +80,32 @@ surrogate:                   # scripts/fit_docking_surrogate.py (lmtcfe_jax/poli
     obs: [[0, 1, 2], [3, 4], [5, 6, 7]]   # berth pose, obstacle, velocities
     pose: [[0, 1, 2], [3, 4, 5]]          # berth pose, velocities
 explain:                     # `lmtcfe explain docking [--config configs/docking.yaml]`: the embedded defaults
-  states: 10000              # on-policy observations explained in one call
-  mode: contrast             # contrast | target | change
-  min_change: null           # change mode: the least change of the commands (one number, or 5: N, N, rad, N, rad)
+  view: pose                 # pose: (x~, y~, psi~, u, v, r), d_obs and psi_obs computed from the pose | obs: the 8 observations
+  states: 10000              # on-policy states explained in one call
+  mode: change               # change: the smallest change of state after which a command moves by min_change
+                             # | contrast: the paper's "what if" objective | target: "why not Y"
+  min_change: [2.0, 5.0, 0.3, 5.0, 0.3]   # change mode: least change of F_bow N, F_port N, alpha_port rad, F_stbd N, alpha_stbd rad
   change_direction: either   # change mode: either | up | down (or one per command)
-  support: leaf              # leaf | data (counterfactuals only where the surrogate saw fitting data)
+  support: data              # data: counterfactuals only where the surrogate saw fitting data | leaf: anywhere in a leaf
   support_margin: 0.0        # feature scales the data support is widened by
   min_support: 1             # leaves of fewer fitting samples are no candidates
   target: null               # 5 commands (N, N, rad, N, rad); null: each state's own command
   target_action: 0           # ... with this action shifted (0 F_bow, 1 F_port, 2 alpha_port, 3 F_stbd, 4 alpha_stbd)
   target_shift: 5.0          # ... by this much in its unit (minus it where plus leaves the thruster's range)
   target_tolerance: 0.1      # target met: within this many output scales in every output
-  immutable_obstacle: false  # true: d_obs and psi_obs may not change
-  feasibility: none          # pose: d_obs, psi_obs kept equal to what the pose (x~, y~, psi~) gives, at every solver step (slower)
-  output_bounds: null        # 'actuators': the surrogate's outputs at x_cf within the thrusters' limits (much slower)
+  immutable_obstacle: false  # obs view: true keeps d_obs and psi_obs unchanged
+  feasibility: none          # obs view: pose keeps d_obs, psi_obs equal to what the pose (x~, y~, psi~) gives, at every solver step (slower)
+  output_bounds: null        # 'actuators': the surrogate's outputs at x_cf within the thrusters' limits (contrast and target mode; much slower)
   num_explanations: 1
   candidates: all            # 'all' or a number of leaves
   alpha: 1.0
   beta: 1.0
   sparsity: 0.0
-  correction_rounds: 0      # Gauss-Newton rounds on the black box in each counterfactual's leaf (4 helps)
-  target_rounds: 0          # target mode: trust-region rounds for counterfactuals still missing the target (16 helps)
+  correction_rounds: 4       # Gauss-Newton rounds on the black box in each counterfactual's leaf
+  target_rounds: auto        # trust-region rounds for counterfactuals the policy does not confirm (auto: 8 in change and target mode)
   seed: 0
   policy: null               # policy file; null: the shipped one
-  surrogate: null            # tree file (FlatTree.save); null: the shipped one
+  surrogate: null            # tree file (FlatTree.save); null: the shipped one of the view
   examples: 3                # explanations printed as tables
   figure_states: 4           # harbour panels in figure.png (0: no figure)
-  out: lmtcfe_out/docking_{mode}
+  out: lmtcfe_out/docking_{view}_{mode}

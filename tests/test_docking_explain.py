@@ -92,7 +92,7 @@ def test_pose_projection_makes_obstacle_observations_follow_the_pose(env, sample
 def test_cli_docking_with_the_pose_projection_is_pose_consistent(tmp_path):
     out = tmp_path / "dock_pose"
     assert cli_main(["explain", "docking", "--states", "16", "--mode", "target", "--out", str(out),
-                     "--no-progress", "--set", "feasibility=pose", "--set", "figure_states=0",
+                     "--no-progress", "--set", "view=obs", "--set", "feasibility=pose", "--set", "figure_states=0",
                      "--examples", "0"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pose_projection"] is True and summary["status"]["ok"] == 16
@@ -126,20 +126,30 @@ def test_targets_shift_one_thruster():
 
 
 def test_cli_docking_runs_and_writes_its_files(tmp_path, capsys):
+    """The default job: change mode in the pose view with data support; every
+    counterfactual a consistent pose, the summary's shares those of the arrays written."""
     out = tmp_path / "dock"
     assert cli_main(["explain", "docking", "--states", "64", "--out", str(out), "--no-progress",
                      "--examples", "2", "--set", "figure_states=2"]) == 0
     printed = capsys.readouterr().out
     assert "states/s" in printed and "pose-consistent" in printed and "F_port" in printed
+    assert "view pose" in printed and "change mode" in printed
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["application"] == "docking" and summary["states"] == 64
+    assert summary["application"] == "docking" and summary["states"] == 64 and summary["view"] == "pose"
     assert sum(summary["status"].values()) == 64 and "feasible_share" in summary
-    for key in ("first_call_s", "states_per_s", "share_not_ok", "mean_fidelity_gap",
-                "same_direction_share", "fidelity", "mean_abs_dx_by_feature"):
+    for key in ("first_call_s", "states_per_s", "share_not_ok", "median_fidelity_gap", "change_met_share",
+                "fidelity", "mean_abs_dx_by_feature", "in_support_share", "pose_consistent_share",
+                "collision_free_share", "median_features_changed", "median_l1_feature_scales",
+                "distinct_counterfactuals", "distinct_states"):
         assert key in summary, key
+    assert summary["pose_consistent_share"] == 1.0
     with np.load(out / "results.npz", allow_pickle=False) as arrays:
-        assert arrays["x_cf"].shape == (64, 1, 8) and arrays["cf_pose"].shape == (64, 1, 3)
+        valid = arrays["valid"][:, 0]
+        assert arrays["x_cf"].shape == (64, 1, 6) and arrays["cf_pose"].shape == (64, 1, 3)
         assert arrays["pose_feasible"].shape == (64, 1) and arrays["state_pose"].shape == (64, 3)
+        assert arrays["observations"].shape == (64, 8)
+        assert summary["collision_free_share"] == round(float(arrays["collision_free"][:, 0][valid].mean()), 4)
+        assert summary["change_met_share"] == round(float(arrays["change_met"][:, 0][valid].mean()), 4)
     csv = (out / "explanations.csv").read_text().splitlines()
     assert csv[0].startswith("state,x_berth (m),x_berth_cf (m),d_x_berth (m)")
     assert len(csv) == 1 + int(np.sum(summary["explained_share"] * 64).round())
@@ -149,7 +159,7 @@ def test_cli_docking_runs_and_writes_its_files(tmp_path, capsys):
 
 def test_cli_docking_target_mode_immutable_obstacle(tmp_path):
     out = tmp_path / "dock_t"
-    assert cli_main(["explain", "docking", "--states", "32", "--mode", "target",
+    assert cli_main(["explain", "docking", "--states", "32", "--mode", "target", "--set", "view=obs",
                      "--immutable-obstacle", "--out", str(out), "--no-progress",
                      "--set", "figure_states=0", "--examples", "0"]) == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -180,3 +190,9 @@ def test_docking_figure_without_pyplot(env, sampler, tmp_path):
     assert len(fig.axes) == 2 and (tmp_path / "f.png").stat().st_size > 10000
     ax = fig.axes[0]
     assert len(ax.patches) >= 2 + len(env.harbour["obstacles"])   # obstacles, berth, hulls
+
+
+def test_obstacle_settings_of_the_obs_view_are_refused_in_the_pose_view():
+    config = {**apps.DOCKING_DEFAULTS, "states": 4, "immutable_obstacle": True}
+    with pytest.raises(apps.ConfigError, match="set view: obs"):
+        apps.prepare_docking(config)

@@ -23,14 +23,19 @@ from lmtcfe_jax.apps.settings import ConfigError, Job
 
 DOCKING_ROLLOUT_STEPS = 200   # on-policy rollouts: steps per episode at most
 
+# Change mode's least change of each command: about a seventh of the bow thruster's
+# 14 N, a fifth of the stern thrusters' 25 N, a fifth of their ±π/2 azimuth range.
+DOCKING_MIN_CHANGE = [2.0, 5.0, 0.3, 5.0, 0.3]
+
 DOCKING_DEFAULTS = {
-    **s.SEARCH_DEFAULTS,
-    "states": 10000, "mode": "contrast", "target": None, "target_action": 0,
+    "view": "pose", "states": 10000, "mode": "change", "min_change": DOCKING_MIN_CHANGE,
+    "change_direction": "either", "support": "data", "support_margin": 0.0, "min_support": 1,
+    "target": None, "target_action": 0,
     "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False, "feasibility": "none",
     "output_bounds": None,
     "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
-    "correction_rounds": 0, "target_rounds": 0, "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
-    "out": "lmtcfe_out/docking_{mode}",
+    "correction_rounds": 4, "target_rounds": "auto", "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
+    "out": "lmtcfe_out/docking_{view}_{mode}",
 }
 DOCKING_FILE_SECTIONS = ("seed", "env", "episode_length", "harbour", "network",
                          "max_train_minutes", "ppo", "evaluation", "surrogate", "explain")
@@ -61,23 +66,25 @@ def docking_targets(y, thruster: int, shift: float) -> np.ndarray:
     return y
 
 
-def load_docking(policy_path=None, surrogate_path=None):
-    """(env, view, policy, tree, metadata) of the docking application."""
+def load_docking(view_name: str = "obs", policy_path=None, surrogate_path=None):
+    """(env, view, policy, tree, metadata) of the docking application in feature view
+    ``view_name`` ("obs": the 8 observations; "pose": x̃, ỹ, ψ̃, u, v, r)."""
     from lmtcfe_jax import envs, policies, views
     env = envs.make("docking")
-    view = views.get("docking")
+    view = views.get("docking", view_name)
     policy = policies.load("docking", path=policy_path)
-    tree, meta = s.checked_surrogate("docking", None, surrogate_path, 8, 5, "the docking policy (8, 5)")
+    tree, meta = s.checked_surrogate("docking", view_name, surrogate_path, view.num_features, 5,
+                                     f"view {view_name!r} ({view.num_features} features, 5 commands)")
     return env, view, policy, tree, meta
 
 
 def prepare_docking(config: dict, progress=None) -> Job:
     """The docking :class:`Job` from its settings (:data:`DOCKING_DEFAULTS`)."""
-    from lmtcfe_jax.envs.docking_geometry import (DOCKING_POSE_TOLERANCE, DockingPose, docking_pose,
-                                                  docking_pose_feasibility)
+    from lmtcfe_jax.envs.docking_geometry import DOCKING_POSE_TOLERANCE, docking_pose
     from lmtcfe_jax.envs.vessel import ACTION_NAMES, ACTION_SCALE, ACTION_UNITS
 
     c = s.check_common(config)
+    view_name = s.choice("view", c["view"], ("pose", "obs"))
     target = s.target(c["target"], 5)
     thruster = s.integer("target_action", c["target_action"], 0)
     if thruster > 4:
@@ -85,16 +92,21 @@ def prepare_docking(config: dict, progress=None) -> Job:
     shift = s.number("target_shift", c["target_shift"])
     tol = s.number("target_tolerance", c["target_tolerance"], 0.0)
     immutable_obstacle = s.boolean("immutable_obstacle", c["immutable_obstacle"])
+    projection = s.choice("feasibility", c["feasibility"], ("none", "pose"))
+    if view_name == "pose" and (immutable_obstacle or projection == "pose"):
+        raise ConfigError("immutable_obstacle and feasibility: pose act on d_obs and psi_obs of the obs "
+                          "view; the pose view computes them from the pose (set view: obs)")
     figure_states = s.integer("figure_states", c["figure_states"], 0)
-    env, view, policy, tree, meta = load_docking(s.optional_path("policy", c["policy"]),
+    env, view, policy, tree, meta = load_docking(view_name, s.optional_path("policy", c["policy"]),
                                                  s.optional_path("surrogate", c["surrogate"]))
     black_box = jax.jit(view.black_box(policy))
     s.say(progress, f"rolling out the docking policy for {c['states']} on-policy states")
-    states = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
+    observations = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
+    states = np.asarray(view.from_observation(observations))
     kwargs = s.explain_kwargs(c, black_box)
     kwargs.update(input_bounds=s.view_input_bounds(view, tree), target_tolerance=tol)
-    projection = s.choice("feasibility", c["feasibility"], ("none", "pose"))
     if projection == "pose":
+        from lmtcfe_jax.envs.docking_geometry import DockingPose
         kwargs["feasibility"] = DockingPose(env)
     if immutable_obstacle:
         kwargs["immutable"] = [3, 4]
@@ -108,41 +120,37 @@ def prepare_docking(config: dict, progress=None) -> Job:
                             else docking_targets(np.asarray(black_box(states)), thruster, shift))
     output_names = list(meta.get("output_names", ACTION_NAMES))
     output_units = list(meta.get("output_units", ACTION_UNITS))
-    last = {}
-
-    def pose_feasibility(result):
-        """docking_pose_feasibility of every counterfactual of ``result``, kept for the
-        last result (summary_extra and arrays_extra both need it)."""
-        if id(result) not in last:
-            last.clear()
-            last[id(result)] = docking_pose_feasibility(env, np.asarray(result.x_cf))
-        return last[id(result)]
+    checks = _PhysicalChecks(env, view)
 
     def summary_extra(result):
-        feasible, _, _ = pose_feasibility(result)
+        physical = checks(result)
         valid = np.asarray(result.valid[:, 0])
-        share = float(feasible[:, 0][valid].mean()) if valid.any() else None
-        return {"feasibility": "pose", "pose_projection": projection == "pose",
-                "immutable_obstacle": immutable_obstacle,
-                "feasible_share": None if share is None else round(share, 4),
+
+        def share(a):
+            return round(float(a[:, 0][valid].mean()), 4) if valid.any() else None
+
+        return {"view": view_name, "feasibility": "pose and collision-free",
+                "pose_projection": projection == "pose", "immutable_obstacle": immutable_obstacle,
+                "pose_consistent_share": share(physical["pose_feasible"]),
+                "collision_free_share": share(physical["collision_free"]),
+                "feasible_share": share(physical["pose_feasible"] & physical["collision_free"]),
                 "feasible_tolerance": list(DOCKING_POSE_TOLERANCE),
                 "feasible_label": (f"pose-consistent (|Δd_obs| <= {DOCKING_POSE_TOLERANCE[0]:g} m, "
-                                   f"|Δψ_obs| <= {DOCKING_POSE_TOLERANCE[1]:g} rad)")}
+                                   f"|Δψ_obs| <= {DOCKING_POSE_TOLERANCE[1]:g} rad) and hull clear")}
 
     def arrays_extra(result):
-        feasible, pose, err = pose_feasibility(result)
-        return {"pose_feasible": feasible, "cf_pose": pose, "pose_error": err,
-                "state_pose": docking_pose(env.berth, *np.moveaxis(np.asarray(result.states)[:, :3], -1, 0))}
+        physical = checks(result)
+        return {**physical, "state_pose": docking_pose(env.berth, *np.moveaxis(np.asarray(result.states)[:, :3], -1, 0)),
+                "observations": np.asarray(observations)}
 
     def feasibility_check(x_cf):
-        feasible, _, err = docking_pose_feasibility(env, x_cf)
-        return np.max(err / np.asarray(DOCKING_POSE_TOLERANCE), axis=-1), feasible
+        return checks.of_points(x_cf)
 
     def figure(result, path):
         from lmtcfe_jax.viz.docking import plot_explanations
-        plot_explanations(result, env, num=figure_states,
-                          title=f"Docking, {c['mode']} mode: vessel at the state (red) and at the "
-                                f"counterfactual (black); arrows: thruster forces", path=path)
+        plot_explanations(result, env, num=figure_states, view=view,
+                          title=f"Docking, view {view_name}, {c['mode']} mode: vessel at the state (red) and at "
+                                f"the counterfactual (black); arrows: the policy's thruster forces", path=path)
 
     def tables(result, out_dir):
         from lmtcfe_jax.report import write_change_tables
@@ -154,8 +162,10 @@ def prepare_docking(config: dict, progress=None) -> Job:
                    f", target {target.tolist()}" if target is not None else
                    f", target: own command with {output_names[thruster]} {shift:+g} "
                    f"{output_units[thruster]}")
-    return Job(title=(f"docking, 8 observations -> 5 thruster commands, {c['mode']} mode"
-                      f"{target_text}{', d_obs and psi_obs immutable' if immutable_obstacle else ''}"),
+    change_text = "" if c["mode"] != "change" else f", least change {c['min_change']}"
+    return Job(title=(f"docking, view {view_name} ({', '.join(view.feature_names)}) -> 5 thruster commands, "
+                      f"{c['mode']} mode{target_text}{change_text}"
+                      f"{', d_obs and psi_obs immutable' if immutable_obstacle else ''}"),
                tree=tree, states=states, black_box=black_box, explain_kwargs=kwargs,
                feature_names=list(view.feature_names), feature_units=list(view.feature_units),
                output_names=output_names, output_units=output_units, fidelity=s.fidelity_report(meta),
@@ -164,5 +174,37 @@ def prepare_docking(config: dict, progress=None) -> Job:
                feasibility_check=feasibility_check)
 
 
-__all__ = ["DOCKING_DEFAULTS", "DOCKING_FILE_SECTIONS", "DOCKING_ROLLOUT_STEPS", "docking_sampler",
+class _PhysicalChecks:
+    """Whether counterfactuals are real situations: their pose reproduces their d_obs,
+    ψ̃_obs (by construction in the pose view) and their hull is clear of walls, quay and
+    obstacles; computed once per result (the summary and the arrays both need them)."""
+
+    def __init__(self, env, view):
+        self.env, self.view, self.last = env, view, {}
+
+    def of_points(self, x_cf):
+        """(residual (...,), feasible (...,) bool) of points (..., k) in the view: the pose
+        mismatch in tolerances, +inf where the hull is not clear."""
+        from lmtcfe_jax.envs.docking_geometry import DOCKING_POSE_TOLERANCE
+        physical = self._checks(np.asarray(x_cf, np.float32))
+        residual = np.max(physical["pose_error"] / np.asarray(DOCKING_POSE_TOLERANCE), axis=-1)
+        feasible = physical["pose_feasible"] & physical["collision_free"]
+        return np.where(physical["collision_free"], residual, np.inf), feasible
+
+    def __call__(self, result):
+        if id(result) not in self.last:
+            self.last = {id(result): self._checks(np.asarray(result.x_cf))}
+        return self.last[id(result)]
+
+    def _checks(self, x_cf):
+        from lmtcfe_jax.envs.docking_geometry import docking_pose_clearance, docking_pose_feasibility
+        flat = x_cf.reshape(-1, x_cf.shape[-1])
+        obs = np.asarray(self.view.to_observation(flat)).reshape(x_cf.shape[:-1] + (8,))
+        feasible, pose, err = docking_pose_feasibility(self.env, obs)
+        clearance, clear = (np.asarray(a) for a in docking_pose_clearance(self.env, obs[..., :3]))
+        return {"pose_feasible": feasible, "cf_pose": pose, "pose_error": err,
+                "clearance": clearance, "collision_free": clear}
+
+
+__all__ = ["DOCKING_DEFAULTS", "DOCKING_MIN_CHANGE", "DOCKING_FILE_SECTIONS", "DOCKING_ROLLOUT_STEPS", "docking_sampler",
            "docking_targets", "load_docking", "prepare_docking"]

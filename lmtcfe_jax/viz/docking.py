@@ -22,7 +22,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
-from lmtcfe_jax.envs.docking_geometry import docking_pose, docking_pose_feasibility
+from lmtcfe_jax.envs.docking_geometry import docking_pose, docking_pose_clearance, docking_pose_feasibility
 from lmtcfe_jax.explain import Explanation, Status
 
 STATE_COLOUR = "#d62728"
@@ -100,11 +100,13 @@ def pick_states(result: Explanation, num: int = 4) -> np.ndarray:
 
 
 def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, rank: int = 0,
-                      title: str | None = None, path=None):
+                      title: str | None = None, path=None, view=None):
     """A row of harbour panels, one per explained state (``indices``, default
     :func:`pick_states`): the vessel at the state (red) with the policy's thrust there,
     and at the pose of the counterfactual (black; dashed where that pose does not reproduce
-    the counterfactual's d_obs, ψ̃_obs) with the policy's thrust at the counterfactual.
+    the counterfactual's d_obs, ψ̃_obs, or where its hull touches a wall or obstacle) with
+    the policy's thrust at the counterfactual. ``view``: the feature view of ``result``
+    (default the 8 observations; the pose view's points are mapped to observations).
     Writes a PNG to ``path`` when given; returns the Figure (no pyplot)."""
     if indices is None:
         indices = pick_states(result, num)
@@ -114,6 +116,8 @@ def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, r
     axes = fig.subplots(1, cols, squeeze=False)[0]
     states = np.asarray(result.states)
     x_cf = np.asarray(result.x_cf[:, rank])
+    names = ("x̃", "ỹ", "ψ̃", "d_obs", "ψ̃_obs", "u", "v", "r") if view is None else view.feature_names
+    observe = (lambda x: x) if view is None else (lambda x: np.asarray(view.to_observation(x[None]))[0])
     y = np.asarray(result.reference_output)
     y_cf = np.asarray((result.y_cf_black_box if result.y_cf_black_box is not None
                        else result.y_cf_tree)[:, rank])
@@ -123,13 +127,14 @@ def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, r
         draw_vessel(ax, env, eta, y[i], STATE_COLOUR, lw=2.4)
         lines = []
         if bool(np.asarray(result.valid)[i, rank]):
-            feasible, eta_cf, err = docking_pose_feasibility(env, x_cf[i])
-            draw_vessel(ax, env, eta_cf, y_cf[i], CF_COLOUR, dashed=not bool(feasible))
-            names = ("x̃", "ỹ", "ψ̃", "d_obs", "ψ̃_obs", "u", "v", "r")
+            feasible, eta_cf, err = docking_pose_feasibility(env, observe(x_cf[i]))
+            clearance, clear = (np.asarray(a) for a in docking_pose_clearance(env, x_cf[i, :3]))
+            draw_vessel(ax, env, eta_cf, y_cf[i], CF_COLOUR, dashed=not (bool(feasible) and bool(clear)))
             changed = np.flatnonzero(np.abs(x_cf[i] - states[i]) > 1e-6)
             lines = [f"{names[j]}: {states[i, j]:+.2f} → {x_cf[i, j]:+.2f}" for j in changed[:4]]
             lines.append("pose consistent" if feasible else
                          f"pose inconsistent (Δd_obs {err[0]:.2f} m, Δψ_obs {err[1]:.2f} rad)")
+            lines.append(f"hull clear ({clearance:.2f} m)" if clear else "hull touches a wall or obstacle")
         else:
             lines = [f"no explanation ({Status(int(np.asarray(result.status)[i])).name.lower()})"]
         ax.set_title(f"state {i}", fontsize=9)
