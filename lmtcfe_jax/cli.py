@@ -240,12 +240,12 @@ def _run(app, config: dict, progress: _Progress) -> int:
         pick = _example_states(np.asarray(result.states), ok, c["examples"])
         for i in pick:
             if job.tables is not None:
-                from lmtcfe_jax.report import change_rows, format_change_table
+                from lmtcfe_jax.report import change_rows, format_change_table, table_title
                 rows = change_rows(result, int(i), feature_names=job.feature_names,
                                    feature_units=job.feature_units,
                                    output_names=job.output_names, output_units=job.output_units)
                 print("\n".join("  " + line for line in
-                                format_change_table(rows, title=f"state {int(i)}").splitlines()))
+                                format_change_table(rows, title=table_title(result, int(i))).splitlines()))
                 continue
             print("  " + describe(result, int(i), feature_names=job.feature_names,
                                   feature_units=job.feature_units,

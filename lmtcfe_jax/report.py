@@ -156,12 +156,26 @@ def describe(result: Explanation, i: int, rank: int = 0, feature_names=None, out
                f"{'higher' if y_cf[o] > y[o] else 'lower'} ({y[o]:.3g} -> {y_cf[o]:.3g})"
                for o in range(y.shape[0])]
     text = f"state {i}: had " + " and ".join(causes) + ", " + ", ".join(effects) + "."
-    confirmed = result.change_met if result.change_met is not None else result.target_met
-    if confirmed is not None and not bool(confirmed[i, rank]):
+    if confirmed(result, i, rank) is False:
         text += (" The black box does not confirm it: the tree predicts "
                  + ", ".join(f"{output_names[o]} {float(result.y_cf_tree[i, rank, o]):.3g}"
                              for o in range(y.shape[0])) + ".")
     return text
+
+
+def confirmed(result: Explanation, i: int, rank: int = 0) -> bool | None:
+    """Whether the black box confirms state ``i``'s explanation ``rank`` (change mode: it
+    shows the asked change; target mode: it meets the target); None where nothing is
+    asked of it (contrast mode, or no black box)."""
+    met = result.change_met if result.change_met is not None else result.target_met
+    return None if met is None else bool(met[i, rank])
+
+
+def table_title(result: Explanation, i: int, rank: int = 0) -> str:
+    """``state i``, with whether the black box confirms the explanation where that is asked."""
+    verdict = confirmed(result, i, rank)
+    return f"state {i}" + ("" if verdict is None else " (confirmed by the black box)" if verdict
+                           else " (NOT confirmed by the black box: it does not act as the tree says)")
 
 
 def _unit(unit: str) -> str:
@@ -211,7 +225,8 @@ def write_change_tables(result: Explanation, out_dir: str, indices=None, rank: i
                         feature_names, feature_units, output_names, output_units,
                         num_markdown: int = 20) -> list[str]:
     """``explanations.csv`` (one row per explained state: each feature's and each
-    output's value, counterfactual value and change) and ``explanations.md`` (Fig. 3-style
+    output's value, counterfactual value and change, and whether the black box confirms
+    it where that is asked) and ``explanations.md`` (Fig. 3-style
     tables of the first ``num_markdown`` of ``indices``, default the explained states) in
     ``out_dir``. Returns the paths written."""
     import csv
@@ -230,6 +245,9 @@ def write_change_tables(result: Explanation, out_dir: str, indices=None, rank: i
             cols += [f"{n}{unit}", f"{n}_cf{unit}", f"d_{n}{unit}"]
         if result.target is not None:
             cols += [f"{n}_target{f' ({u})' if u else ''}" for n, u in zip(output_names, output_units)]
+        asked = result.change_met is not None or result.target_met is not None
+        if asked:
+            cols.append("confirmed_by_black_box")
         w.writerow(cols)
         for i in indices:
             row = [int(i)]
@@ -238,6 +256,8 @@ def write_change_tables(result: Explanation, out_dir: str, indices=None, rank: i
                 row += [f"{a:.6g}", f"{b:.6g}", f"{d:.6g}"]
             if result.target is not None:
                 row += [f"{r[6]:.6g}" for r in rows if r[0] == "action"]
+            if asked:
+                row.append(int(confirmed(result, int(i), rank)))
             w.writerow(row)
     md_path = os.path.join(out_dir, "explanations.md")
     with open(md_path, "w") as fh:
@@ -245,5 +265,5 @@ def write_change_tables(result: Explanation, out_dir: str, indices=None, rank: i
                  "change of each feature, and the actions at both\n\n")
         for i in indices[:num_markdown]:
             fh.write(format_change_table(change_rows(result, int(i), rank, **names),
-                                         title=f"state {int(i)}", markdown=True) + "\n\n")
+                                         title=table_title(result, int(i), rank), markdown=True) + "\n\n")
     return [csv_path, md_path]
