@@ -25,6 +25,12 @@ vessel), the fidelity gap |tree − black box| at x' (output scales), J under th
 (LMT methods; float64, the same evaluator for all) and J with the black box's output
 (every method). Writes compare.json, compare.md and compare.png to benchmarks/results/
 (or ``--out``) and prints one JSON line per method.
+
+Explanation QUALITY, the change-mode question asked of every method (the library's
+default jobs, the paper objective, the paper, Wachter, DiCE; validity, feasibility and
+support judged by the policy and the data, L1 in a common space):
+``python benchmarks/compare.py --quality [options]``, which runs
+:mod:`benchmarks.quality` (``python benchmarks/quality.py --help``).
 """
 
 from __future__ import annotations
@@ -286,6 +292,10 @@ def plot(rows, path):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--quality" in argv:   # the quality comparison: benchmarks/quality.py
+        from benchmarks import quality
+        return quality.main([a for a in argv if a != "--quality"])
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--states", type=int, default=1000, help="states per application")
     parser.add_argument("--apps", default="pendulum,docking")
