@@ -46,7 +46,9 @@ Metrics, all with the POLICY (never the tree), per method and application:
   within the 95th percentile of held-out on-policy samples' nearest-neighbour distances to
   the training samples (``--train-samples`` and ``--heldout-samples`` drawn with the
   applications' samplers, other seeds than the explained states, in each method's own
-  feature space; a scipy KD-tree);
+  feature space; a scipy KD-tree); ``support_distance``: the median of that distance over the
+  threshold (graded; the json's ``states_in_support`` calibrates: the explained states
+  themselves, about 95%);
 * ``gap`` (LMT methods): the median per output of |tree − policy| at x' (outputs' units);
 * over the valid counterfactuals: ``changed`` (median features changed, |Δx| > 1e-6
   feature scales), ``l1`` (median L1 in the method's own feature scales), ``l1_common``
@@ -59,7 +61,8 @@ Metrics, all with the POLICY (never the tree), per method and application:
   excluded: the library's median of ``--repeats`` calls after a compiling one; the peers
   compile on two states first).
 
-Writes quality.json, quality.md and quality.png to benchmarks/results/ (or ``--out``) and
+Writes quality.json, quality.md and quality.png to benchmarks/results/ (or ``--out``),
+with ``--save-counterfactuals PATH`` every method's states and counterfactuals (.npz), and
 prints one JSON line per method.
 """
 
@@ -72,7 +75,6 @@ import os
 import platform
 import sys
 import time
-from typing import Callable
 
 if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -371,7 +373,8 @@ def evaluate(app: QualityApp, space: Space, x_cf, seconds, *, lmt: bool) -> tupl
     valid = found & np.any(np.abs(y_cf - y) >= app.delta, axis=1)
     _, feasible = space.job.feasibility_check(np.where(found[:, None], x_cf, np.nan))
     feasible = np.asarray(feasible, bool) & found
-    supported = space.support.contains(x_cf) & found
+    distance = space.support.distance(x_cf)
+    supported = (distance <= space.support.threshold) & found
     dx = (x_cf - states) / space.feature_scale
     l1 = np.sum(np.abs(dx), 1)
     changed = np.sum(np.abs(dx) > CHANGE_TOL, 1)
@@ -381,6 +384,7 @@ def evaluate(app: QualityApp, space: Space, x_cf, seconds, *, lmt: bool) -> tupl
            "states_per_s": round(used / seconds, 1) if seconds > 0 else None,
            "found": _share(found), "valid": _share(valid), "valid_feasible": _share(valid & feasible),
            "feasible": _share(feasible[found]), "in_support": _share(supported[found]),
+           "support_distance": _median(distance[found] / space.support.threshold),
            "changed": _median(changed[valid]), "l1": _median(l1[valid]), "l1_common": _median(l1_common[valid]),
            "distinct_counterfactuals": _distinct(x_cf[found], space.feature_scale) if found.any() else 0,
            "distinct_states": _distinct(states[found], space.feature_scale) if found.any() else 0}
@@ -402,7 +406,7 @@ def _median(a):
 # ----------------------------------------------------------------------------- report
 COLUMNS = (("label", "method"), ("features", "features"), ("states", "states"), ("valid", "valid"),
            ("valid_feasible", "valid & feasible"), ("feasible", "feasible"), ("in_support", "in support"),
-           ("changed", "changed"), ("l1", "L1 own"), ("l1_common", "L1 common"),
+           ("support_distance", "NN distance / threshold"), ("changed", "changed"), ("l1", "L1 own"), ("l1_common", "L1 common"),
            ("l1_common_paired", "L1 common, paired"), ("gap", "gap (median)"), ("distinct", "distinct cf / states"),
            ("states_per_s", "states/s"))
 
@@ -424,6 +428,8 @@ def markdown(rows, header, verdicts) -> str:
         if app in verdicts:
             lines += ["", verdicts[app]]
         lines.append("")
+    if "_all" in verdicts:
+        lines += [verdicts["_all"], ""]
     return "\n".join(lines)
 
 
@@ -455,20 +461,30 @@ def verdict(rows, app: str) -> tuple[dict, str]:
     return out, "Bar: " + " ".join(words)
 
 
+def feasible_everywhere(rows) -> list[str]:
+    """The methods whose counterfactuals are all feasible on every application."""
+    apps_ = set(r["app"] for r in rows)
+    return [m for m in METHODS if {r["app"] for r in rows if r["method"] == m and r["feasible"] == 1.0} == apps_]
+
+
 def plot(rows, path):
     from matplotlib.figure import Figure
 
     apps_ = list(dict.fromkeys(r["app"] for r in rows))
-    panels = (("valid", "validity (policy)"), ("valid_feasible", "valid & feasible"),
-              ("in_support", "in support (data)"), ("l1_common", "median L1, common space"))
+    panels = (("valid", "validity (policy)", False), ("valid_feasible", "valid & feasible", False),
+              ("in_support", "in support (data)", False), ("l1_common", "median L1, common space (log)", True))
     fig = Figure(figsize=(14, 3.4 * len(apps_)))
     for i, app in enumerate(apps_):
         sub = [r for r in rows if r["app"] == app]
-        for j, (key, label) in enumerate(panels):
+        for j, (key, label, log) in enumerate(panels):
             ax = fig.add_subplot(len(apps_), len(panels), i * len(panels) + j + 1)
-            values = [r.get(key) or 0.0 for r in sub]
+            values = [r.get(key) or (np.nan if log else 0.0) for r in sub]
             colors = ["tab:green" if r["method"] == "lmtcfe" else "tab:blue" for r in sub]
             ax.bar(range(len(sub)), values, color=colors)
+            if log:
+                ax.set_yscale("log")
+            else:
+                ax.set_ylim(0.0, 1.05)
             ax.set_xticks(range(len(sub)), [r["label"] for r in sub], rotation=25, ha="right", fontsize=7)
             ax.set_title(f"{app}: {label}", fontsize=9)
     fig.tight_layout()
@@ -489,12 +505,14 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3, help="timed library calls")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=RESULTS)
+    parser.add_argument("--save-counterfactuals", default=None, metavar="NPZ",
+                        help="also write every method's states and counterfactuals to this .npz")
     args = parser.parse_args(argv)
     methods = args.methods.split(",")
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         parser.error(f"unknown methods {unknown}; known: {list(METHODS)}")
-    rows, verdicts, extra_info = [], {}, {}
+    rows, verdicts, extra_info, arrays = [], {}, {}, {}
     for name in args.apps.split(","):
         app = application(name, args.states, args.seed, args.train_samples, args.heldout_samples)
         default, paper = app.spaces["default"], app.spaces["paper"]
@@ -518,6 +536,8 @@ def main(argv=None):
                 row["library_policy_disagree"] = int(np.sum(library_met != valid))
             row = {"benchmark": "quality", "app": name, "method": method, "label": METHODS[method], **row, **extra}
             valid_by[method], l1_by[method] = valid, l1c
+            arrays[f"{name}/{method}/x_cf"] = np.asarray(x_cf, np.float32)
+            arrays[f"{name}/{method}/states"] = np.asarray(space.states[:len(x_cf)], np.float32)
             app_rows.append(row)
         paired = [m for m in PAIRED_METHODS if m in valid_by and len(valid_by[m]) == args.states]
         both = np.all([valid_by[m] for m in paired], axis=0) if paired else None
@@ -528,8 +548,13 @@ def main(argv=None):
             print(json.dumps(row), flush=True)
         rows += app_rows
         verdicts[name] = verdict(rows, name)
-        extra_info[name] = {"delta": app.delta.tolist(), "paired_methods": paired,
-                            "support_threshold": {k: s.support.threshold for k, s in app.spaces.items()}}
+        extra_info[name] = {
+            "delta": app.delta.tolist(), "paired_methods": paired,
+            "spaces": {k: sp.view_name for k, sp in app.spaces.items()},
+            "support_threshold": {sp.view_name: sp.support.threshold for sp in app.spaces.values()},
+            # calibration: the explained (on-policy) states themselves, about the quantile
+            "states_in_support": {sp.view_name: _share(sp.support.contains(sp.states)) for sp in app.spaces.values()}}
+    everywhere = feasible_everywhere(rows)
     meta = {"states": args.states, "beta": args.beta, "paper_leaves": args.paper_leaves,
             "paper_states": args.paper_states, "dice_states": args.dice_states,
             "train_samples": args.train_samples, "heldout_samples": args.heldout_samples,
@@ -538,15 +563,27 @@ def main(argv=None):
             "machine": platform.machine(), "load_average": load_average(), "library": library_info()}
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "quality.json"), "w") as fh:
-        json.dump({"meta": meta, "rows": rows, "bar": {k: v[0] for k, v in verdicts.items()}}, fh, indent=1)
+        json.dump({"meta": meta, "rows": rows, "bar": {**{k: v[0] for k, v in verdicts.items()},
+                                                       "feasible_on_every_application": everywhere}}, fh, indent=1)
+    if args.save_counterfactuals:
+        np.savez_compressed(args.save_counterfactuals, **arrays)
+    units = {"pendulum": "N·m", "docking": "N, N, rad, N, rad"}
+    deltas = "; ".join(f"{a} δ = {', '.join(f'{d:g}' for d in e['delta'])} {units.get(a, '')}"
+                       for a, e in extra_info.items())
     header = (f"The smallest change of state after which the policy's action changes by at least δ "
-              f"(pendulum δ = 0.5 N·m; docking δ = {extra_info.get('docking', {}).get('delta', '–')} in at "
-              f"least one command), {args.states} on-policy states per application, every figure measured "
+              f"({deltas}; in at least one output), {args.states} on-policy states per application, every figure measured "
               f"with the policy: `python benchmarks/quality.py --states {args.states}` ({meta['cpu_count']} "
               f"CPU cores, load average {meta['load_average'][0]}). valid: share of states; feasible, in "
               f"support: of the returned counterfactuals; changed, L1: medians over the valid ones (feature "
               f"scales; common space: pendulum (θ, θ̇), docking (x̃, ỹ, ψ̃, u, v, r); paired: over the states "
-              f"valid for {', '.join(PAIRED_METHODS)}); gap: median |tree − policy| per output at x' (units).")
+              f"valid for all of {', '.join(PAIRED_METHODS)} that ran); NN distance / threshold: median over the returned ones of the "
+              f"distance to the nearest on-policy training sample over the in-support threshold (the states "
+              f"themselves: " + "; ".join(f"{a} " + ", ".join(f"{v} {100 * s:.1f}% in support" for v, s in
+                                                               e["states_in_support"].items())
+                                         for a, e in extra_info.items())
+              + "); gap: median |tree − policy| per output at x' (units).")
+    verdicts["_all"] = ({}, "Methods at 100% feasibility on every application run: "
+                            f"{', '.join(METHODS[m] for m in everywhere) or 'none'}.")
     with open(os.path.join(args.out, "quality.md"), "w") as fh:
         fh.write(markdown(rows, header, {k: v[1] for k, v in verdicts.items()}))
     plot(rows, os.path.join(args.out, "quality.png"))

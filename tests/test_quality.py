@@ -15,7 +15,7 @@ from benchmarks import quality  # noqa: E402
 
 STATES = 8
 ROW_FIELDS = {"app", "method", "label", "features", "states", "found", "valid", "valid_feasible", "feasible",
-              "in_support", "changed", "l1", "l1_common", "l1_common_paired", "distinct_counterfactuals",
+              "in_support", "support_distance", "changed", "l1", "l1_common", "l1_common_paired", "distinct_counterfactuals",
               "distinct_states", "states_per_s", "seconds"}
 
 
@@ -39,7 +39,7 @@ def test_quality_table_and_validity_by_the_policy(tmp_path, monkeypatch):
     monkeypatch.setattr(quality, "run_library", tampered)
     rows = quality.main(["--states", str(STATES), "--apps", "pendulum", "--methods", "lmtcfe,wachter",
                          "--train-samples", "2000", "--heldout-samples", "200", "--repeats", "1",
-                         "--out", str(tmp_path)])
+                         "--out", str(tmp_path), "--save-counterfactuals", str(tmp_path / "cf.npz")])
     out = json.loads((tmp_path / "quality.json").read_text())
     assert out["rows"] == json.loads(json.dumps(rows))
     by = {r["method"]: r for r in out["rows"]}
@@ -62,9 +62,14 @@ def test_quality_table_and_validity_by_the_policy(tmp_path, monkeypatch):
     assert lib["feasible"] == 1.0 and len(lib["gap"]) == 1 and "gap" not in by["wachter"]
     assert lib["l1_common"] == lib["l1"]                    # theta is the common space
     assert by["wachter"]["valid"] > 0.0 and len(by["wachter"]["asked"]) == 2
+    spaces = out["meta"]["apps"]["pendulum"]["states_in_support"]
+    assert set(spaces) == {"theta", "xy"} and all(0.0 <= v <= 1.0 for v in spaces.values())
+    assert out["bar"]["feasible_on_every_application"][:1] == ["lmtcfe"]
     md = (tmp_path / "quality.md").read_text()
     assert "| lmtcfe (defaults) | theta |" in md and "| wachter | xy |" in md and "Bar:" in md
     assert (tmp_path / "quality.png").stat().st_size > 0
+    saved = np.load(tmp_path / "cf.npz")
+    assert saved["pendulum/lmtcfe/x_cf"].shape == (STATES, 2) and saved["pendulum/wachter/x_cf"].shape == (STATES, 3)
 
 
 def test_support_index_is_the_held_out_quantile():
