@@ -18,6 +18,8 @@ def map_chunks(fn, args, chunk: int):
     sequentially; the outputs cut back to the batch."""
     B = args[0].shape[0]
     num = -(-B // chunk)
+    if num == 1:   # one chunk: no loop (XLA on CPU runs loop bodies slower)
+        return fn(*args)
     pad = num * chunk - B
     padded = [pad_rows(a, pad).reshape((num, chunk) + a.shape[1:]) for a in args]
     out = jax.lax.map(lambda xs: fn(*xs), tuple(padded))

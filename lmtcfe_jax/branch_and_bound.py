@@ -9,12 +9,12 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, solve_band,
-                                       solve_change)
+from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
+                                       solve_band, solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
-from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, leaf_problem, lower_bounds,
-                                objective, refined_lower_bound)
+from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, feasible_box_offsets, leaf_problem,
+                                lower_bounds, objective, refined_lower_bound)
 from lmtcfe_jax.solve import output_bounds_met, solve_leaf
 
 FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most this
@@ -61,9 +61,18 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     leaf_chunk, solver, contrast = options.leaf_chunk, options.solver, options.contrast
     feasibility = options.feasibility
     S, m = x.shape
+    k = num_explanations
+    problem = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), cons, options), (None, 0, 0, 0, None))
+    solve = jax.vmap(leaf_solver(options, cons), (0, None, 0))
+    objectives = jax.vmap(objective, (0, 0, None))
+    if options.distance_only and options.uses_exact_bounds(r.shape[1], m) and num_candidates == tree.num_leaves:
+        # Every leaf's optimum, computed features first from the leaf boxes (no per-state boxes).
+        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
+        bound = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
+        cand = jnp.broadcast_to(jnp.arange(tree.num_leaves, dtype=jnp.int32), bound.shape)
+        return _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve, objectives, options)
     cand = candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)  # (S, K)
     K = cand.shape[1]
-    k = num_explanations
     slots = S * min(leaf_chunk, K)
     depth = min(K, 4 * leaf_chunk)    # the most leaves one state takes in a step
     boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
@@ -81,22 +90,8 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
-    problem = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), cons, options), (None, 0, 0, 0, None))
-    solve = jax.vmap(leaf_solver(options, cons), (0, None, 0))
-    objectives = jax.vmap(objective, (0, 0, None))
     if options.uses_exact_bounds(r.shape[1], m):
-        # Each bound is its leaf's optimum (shrunk by 1e-6): no search, solve the k best.
-        position = lowest(bound) if k == 1 else jax.lax.top_k(-bound, k)[1]   # (S, k)
-        owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
-        leaves = cand[owner, position]
-        sub = problem(tree, leaves, x[owner], r[owner], cons)
-        x_new = solve(sub, wts, curvature[leaves])
-        j = objectives(sub, x_new, wts)
-        ok = sub.feasible & jnp.isfinite(bound[owner, position]) & usable_points(sub, x_new, x[owner], wts, options, cons)
-        neg, top = jax.lax.top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
-        best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
-        return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
-                jnp.isfinite(jnp.min(bound, axis=1)))
+        return _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve, objectives, options)
     state_ids = jnp.arange(S)
     never = jnp.iinfo(jnp.int32).max
 
@@ -214,6 +209,23 @@ def usable_points(sub: LeafProblem, x_new, x, wts, options: ExplainOptions, cons
     return ok
 
 
+def _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve, objectives, options):
+    """Where each bound is its leaf's optimum (shrunk by 1e-6): no search, the k best leaves
+    by bound solved. Returns as :func:`branch_and_bound`."""
+    S, m = x.shape
+    position = lowest(bound) if k == 1 else jax.lax.top_k(-bound, k)[1]   # (S, k)
+    owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
+    leaves = cand[owner, position]
+    sub = problem(tree, leaves, x[owner], r[owner], cons)
+    x_new = solve(sub, wts, curvature[leaves])
+    j = objectives(sub, x_new, wts)
+    ok = sub.feasible & jnp.isfinite(bound[owner, position]) & usable_points(sub, x_new, x[owner], wts, options, cons)
+    neg, top = jax.lax.top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
+    best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
+    return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
+            jnp.isfinite(jnp.min(bound, axis=1)))
+
+
 def requirement_problem(sub: LeafProblem, cons: Constraints, options: ExplainOptions) -> LeafProblem:
     """The leaf problem with the hard target band as bounds on its output error (within
     the output bounds); unchanged in the other modes."""
@@ -252,7 +264,8 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
     :func:`lmtcfe_jax.problem.lower_bounds`."""
     S, n = r.shape
     if options.uses_exact_bounds(n, x.shape[1]):
-        return _leaf_optima(x, r, lower, upper, coef, intercept, feasible, cons, wts, options)
+        offsets = (jnp.moveaxis(lower - x[:, None, :], -1, 0), jnp.moveaxis(upper - x[:, None, :], -1, 0))
+        return _leaf_optima(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
     out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
     if options.mode == "change":
         lo, hi, asked = change_requirement(cons.change_up, cons.change_down)
@@ -267,16 +280,26 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
                                  any_of=options.mode == "change")
 
 
-def _leaf_optima(x, r, lower, upper, coef, intercept, feasible, cons, wts, options):
-    """D at each leaf's exact optimum (closed-form modes): (S, K), +inf where none."""
-    solve = closed_form_solver(options, cons)
-    per_state_coef = coef.ndim == 4
-
-    def one(xs, rs, lo, hi, c, b, ok):
-        p = LeafProblem(x=xs, lower=lo, upper=hi, coef=c, e0=jnp.sum(c * xs, axis=-1) + b - rs,
-                        e_lower=cons.output_lower - rs, e_upper=cons.output_upper - rs, feasible=ok)
-        return solve(requirement_problem(p, cons, options), wts)[1]
-
-    leaves = jax.vmap(one, (None, None, 0, 0, 0, 0, 0))
-    axes = (0, 0, 0, 0, 0 if per_state_coef else None, 0 if per_state_coef else None, 0)
-    return jax.vmap(leaves, axes)(x, r, lower, upper, coef, intercept, feasible)
+def _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options):
+    """D at each leaf's exact optimum (closed-form modes, no L0; see
+    :func:`lmtcfe_jax.minimal_change.knapsack_costs`) from the boxes' offsets from the
+    states, features first (d_lower, d_upper (m, S, K)): (S, K), +inf where none. Change:
+    the cheapest asked (output, direction); band: the one output's band within its bounds."""
+    S, n = r.shape
+    if coef.ndim == 3:
+        coef, intercept = coef[None], intercept[None]
+    out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]   # (S, 1, n)
+    best = jnp.full(feasible.shape, jnp.inf)
+    for i in range(n):
+        c = jnp.moveaxis(coef[..., i, :], -1, 0)                              # (m, S|1, K)
+        e0 = jnp.sum(coef[..., i, :] * x[:, None, :], axis=-1) + intercept[..., i] - r[:, None, i]
+        if options.mode == "change":
+            asks = ((cons.change_up[i], jnp.inf, jnp.isfinite(cons.change_up[i])),
+                    (-jnp.inf, -cons.change_down[i], jnp.isfinite(cons.change_down[i])))
+        else:
+            asks = ((-cons.band[i], cons.band[i], True),)
+        for lo, hi, asked in asks:
+            cost = knapsack_costs(d_lower, d_upper, c, e0, jnp.maximum(lo, out_lower[..., i]),
+                                  jnp.minimum(hi, out_upper[..., i]), wts.feature)
+            best = jnp.minimum(best, jnp.where(asked, cost, jnp.inf))
+    return jnp.where(feasible, best, jnp.inf)

@@ -181,7 +181,10 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         Chunks whose targets are all met skip the round.
       state_chunk: states solved together (memory and straggler control); "auto": about
         2^20 / (leaves * m^2), a power of two in 32..256 (the bounds' work per chunk
-        stays near cache size: 256 for the pendulum's tree, 32 for the docking vessel's).
+        stays near cache size: 256 for the pendulum's tree, 32 for the docking vessel's);
+        where the bounds are exact and every leaf a candidate (change mode and the
+        one-output band without L0), up to 16,384 states in one piece
+        (:data:`lmtcfe_jax.options.UNLOOPED_STATES`).
       leaf_chunk: leaf slots per state in a branch-and-bound step (a step solves
         ``state_chunk * leaf_chunk`` leaves, dealt to the states with open leaves);
         "auto": 1 in target mode with one output, no L0 and no output bounds (the bounds

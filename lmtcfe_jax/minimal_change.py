@@ -76,6 +76,45 @@ def interval_move(d_lower, d_upper, coef, e0, lo, hi, wts: Weights, sparse: bool
     return d[best], cost[best]
 
 
+def knapsack_costs(d_lower, d_upper, coef, e0, lo, hi, feature_weight):
+    """D of :func:`interval_move` without L0 for a batch of problems laid out features
+    first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...), feature_weight (m,); +inf where
+    no point of the box meets the interval. The same arithmetic as interval_move, written
+    as elementwise operations over the batch (the m features and m² price comparisons
+    unrolled): XLA on CPU vectorises these over the batch, where vmapping interval_move
+    reduces over a minor axis of m."""
+    m = coef.shape[0]
+    w = [feature_weight[j] for j in range(m)]
+    d0 = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
+    g0 = e0 + _sum(coef[j] * d0[j] for j in range(m))
+    down = g0 > hi
+    shortfall = jnp.where(g0 < lo, lo - g0, jnp.where(down, g0 - hi, 0.0))
+    c = [jnp.where(down, -coef[j], coef[j]) for j in range(m)]
+    slope = [jnp.abs(cj) for cj in c]
+    room = [jnp.where(c[j] > 0, d_upper[j] - d0[j], jnp.where(c[j] < 0, d0[j] - d_lower[j], 0.0)) for j in range(m)]
+    capacity = [jnp.where(slope[j] > 0, slope[j] * room[j], 0.0) for j in range(m)]
+    safe_slope = [jnp.where(s > 0, s, 1.0) for s in slope]
+    price = [jnp.where(capacity[j] > 0, w[j] / safe_slope[j], jnp.inf) for j in range(m)]
+    cost = 0.0
+    for j in range(m):
+        # Coordinates cheaper than j (ties: the lower index) fill the shortfall first.
+        before = _sum(jnp.where((price[i] < price[j]) | ((price[i] == price[j]) & (i < j)), capacity[i], 0.0)
+                      for i in range(m) if i != j)
+        used = jnp.clip(shortfall - before, 0.0, capacity[j])
+        d = d0[j] + jnp.sign(c[j]) * jnp.where(slope[j] > 0, used / safe_slope[j], 0.0)
+        cost = cost + w[j] * jnp.abs(d)
+    met = (_sum(capacity) >= shortfall) & (lo <= hi)
+    return jnp.where(met, cost, jnp.inf)
+
+
+def _sum(terms):
+    """The sum of ``terms`` in order (0.0 for none)."""
+    total = 0.0
+    for t in terms:
+        total = total + t
+    return total
+
+
 def change_requirement(change_up, change_down):
     """The change requirement as the (2n,) intervals of e, one per (output, direction): up
     ``[change_up_i, +inf)``, down ``(-inf, -change_down_i]``, and which are asked for

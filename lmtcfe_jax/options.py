@@ -77,6 +77,13 @@ class ExplainOptions:
                 and self.feasibility is None)
 
 
+# Where every leaf's bound is its optimum (no search), ``state_chunk="auto"`` explains up
+# to this many states in one piece: XLA on CPU ran the same work 4-6x slower inside the
+# chunk loop (measured in docs/performance.md), and without a search there are no
+# stragglers to bound; about 35 KB per state at docking size.
+UNLOOPED_STATES = 16384
+
+
 def auto_state_chunk(num_leaves: int, num_features: int) -> int:
     """``state_chunk="auto"``: about 2^20 / (leaves * m^2) states per chunk, a power of two
     in 32..256, so that a chunk's bound pass stays near cache size."""

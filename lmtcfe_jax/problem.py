@@ -96,6 +96,20 @@ def feasible_box(tree: FlatTree, leaf: jax.Array, x: jax.Array, cons: Constraint
     return lower, upper, non_empty & tree.leaf_mask[leaf]
 
 
+def feasible_box_offsets(tree: FlatTree, x: jax.Array, cons: Constraints):
+    """:func:`feasible_box` of every leaf for S states, features first and as offsets from
+    the state: d_lower, d_upper (m, S, L) = box − x, non_empty (S, L). The leaf boxes are
+    cut once; only the offsets and the immutables' checks are per state."""
+    lower = jnp.maximum(jnp.nextafter(tree.leaf_lower, jnp.inf), cons.input_lower).T[:, None, :]   # (m, 1, L)
+    upper = jnp.minimum(tree.leaf_upper, cons.input_upper).T[:, None, :]
+    xt = x.T[:, :, None]                                                                        # (m, S, 1)
+    fixed = cons.immutable[:, None, None]
+    non_empty = jnp.all(lower <= upper, axis=0) & jnp.all(~fixed | ((lower <= xt) & (xt <= upper)), axis=0)
+    d_lower = jnp.where(fixed, 0.0, lower - xt)
+    d_upper = jnp.where(fixed, 0.0, upper - xt)
+    return d_lower, d_upper, non_empty & tree.leaf_mask[None, :]
+
+
 def within_support(tree: FlatTree, margin: jax.Array, min_support: int) -> FlatTree:
     """The tree with each leaf's box cut to its data support widened by ``margin`` (m,)
     (feature units), and leaves of fewer than ``min_support`` fitting samples masked out

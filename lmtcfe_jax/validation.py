@@ -3,13 +3,16 @@ the arrays of the problem and its static :class:`ExplainOptions`."""
 
 from __future__ import annotations
 
+import dataclasses
+
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.minimal_change import MAX_SUBSET_DIM
-from lmtcfe_jax.options import MODES, ORDERINGS, SUPPORTS, ExplainOptions, auto_leaf_chunk, auto_state_chunk
+from lmtcfe_jax.options import (MODES, ORDERINGS, SUPPORTS, UNLOOPED_STATES, ExplainOptions, auto_leaf_chunk,
+                                auto_state_chunk)
 from lmtcfe_jax.problem import Constraints
 from lmtcfe_jax.solve import SolverOptions
 from lmtcfe_jax.tree import FlatTree
@@ -109,7 +112,8 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
     constraints = Constraints(in_lower, in_upper, out_lower, out_upper, _immutable_mask(immutable, m),
                               change_up=change_up, change_down=change_down,
                               band=(np.float32(target_tolerance) * o_scale) if target_band else None)
-    if state_chunk == "auto":
+    auto_chunk = isinstance(state_chunk, str) and state_chunk == "auto"
+    if auto_chunk:
         state_chunk = auto_state_chunk(L, m)
     if leaf_chunk == "auto":
         leaf_chunk = auto_leaf_chunk(mode, n, sparsity, output_bounds is not None)
@@ -123,6 +127,8 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         target_rounds=target_rounds, state_chunk=max(1, min(int(state_chunk), B)), leaf_chunk=int(leaf_chunk),
         solver=solver, target_band=bool(target_band), support=support, support_margin=float(support_margin),
         min_support=int(min_support))
+    if auto_chunk and num_candidates == L and options.uses_exact_bounds(n, m):
+        options = dataclasses.replace(options, state_chunk=min(B, UNLOOPED_STATES))
     quadratic = np.float32(-alpha if mode == "contrast" else 0.0 if (mode == "change" or target_band) else beta)
     return (tree, states, target, constraints, f_scale, o_scale, quadratic, np.float32(sparsity)), options
 
