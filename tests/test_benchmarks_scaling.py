@@ -70,7 +70,7 @@ def test_million_states_small(runs):
     assert row["chunks"] == 2 and row["chunk"] == 1000 and row["sampled_not_counted"] == 0
     assert set(row["status_counts"]) == STATUSES
     assert sum(row["status_counts"].values()) == row["states"]
-    assert row["settings"]["mode"] == "contrast" and row["settings"]["candidates"] == "all"
+    assert row["settings"]["mode"] == "change" and row["settings"]["candidates"] == "all"   # the docking job's default
     assert len(row["rss_after_chunk_mb"]) == 2
     assert row["peak_rss_mb"] >= max(row["rss_after_chunk_mb"]) * 0.99
     assert row["states_per_s"] > 0 and row["wall_s"] > 0

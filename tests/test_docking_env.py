@@ -150,7 +150,7 @@ def test_evaluate_random_policy_runs():
 def test_docking_view():
     from lmtcfe_jax import views
     v = views.get("docking")
-    assert v is views.get("docking", "obs") and views.names("docking") == ["obs"]
+    assert v is views.get("docking", "obs") and views.names("docking") == ["obs", "pose"]
     assert v.feature_names == ENV.observation_names and v.feature_units == dk.OBSERVATION_UNITS
     assert views.get("pendulum").name == "xy"
     s = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.PRNGKey(2), 500))
