@@ -210,8 +210,8 @@ def usable_points(sub: LeafProblem, x_new, x, wts, options: ExplainOptions, cons
 
 
 def _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve, objectives, options):
-    """Where each bound is its leaf's optimum (shrunk by 1e-6): no search, the k best leaves
-    by bound solved. Returns as :func:`branch_and_bound`."""
+    """Where each bound is its leaf's optimum: no search, the k best leaves by bound solved
+    (each solve checked by ``usable_points``). Returns as :func:`branch_and_bound`."""
     S, m = x.shape
     position = lowest(bound) if k == 1 else jax.lax.top_k(-bound, k)[1]   # (S, k)
     owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
