@@ -41,35 +41,19 @@ def interval_move(d_lower, d_upper, coef, e0, lo, hi, wts: Weights, sparse: bool
     """The cheapest move d (m,) in the box [d_lower, d_upper] (containing the state's
     own position where d = 0 lies inside) with ``lo <= e0 + coef . d <= hi`` (coef (m,),
     e0, lo, hi scalars), and its cost D(d): (m,), (). Cost +inf where no point of the box
-    meets it."""
-    d0 = jnp.clip(0.0, d_lower, d_upper)
-    g0 = e0 + jnp.sum(coef * d0)
-    down = g0 > hi
-    shortfall = jnp.where(g0 < lo, lo - g0, jnp.where(down, g0 - hi, 0.0))
-    c = jnp.where(down, -coef, coef)                      # moving c . d up by the shortfall
-    direction = jnp.sign(c)
-    room = jnp.where(direction > 0, d_upper - d0, jnp.where(direction < 0, d0 - d_lower, 0.0))
-    slope = jnp.abs(c)
-    capacity = jnp.where(slope > 0, slope * room, 0.0)    # output moved by each coordinate
-    price = jnp.where(capacity > 0, wts.feature / jnp.where(slope > 0, slope, 1.0), jnp.inf)
-    forced = jnp.abs(d0) > wts.change_tol
+    meets it. With ``sparse``, every support of the moving coordinates is tried."""
+    forced = jnp.abs(jnp.clip(0.0, d_lower, d_upper)) > wts.change_tol
 
     def fill(allowed):
-        cap = jnp.where(allowed, capacity, 0.0)
-        index = jnp.arange(d0.shape[0])
-        cheaper = (price[None, :] < price[:, None]) | ((price[None, :] == price[:, None])
-                                                       & (index[None, :] < index[:, None]))
-        before = jnp.sum(jnp.where(cheaper, cap[None, :], 0.0), axis=1)
-        used = jnp.clip(shortfall - before, 0.0, cap)
-        d = d0 + direction * jnp.where(slope > 0, used / jnp.where(slope > 0, slope, 1.0), 0.0)
-        met = (jnp.sum(cap) >= shortfall) & (lo <= hi)
+        moves, met = _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, wts.feature, allowed)
+        d = jnp.stack(moves)
         changed = forced | (jnp.abs(d) > wts.change_tol)
         cost = jnp.sum(wts.feature * jnp.abs(d)) + wts.sparsity * jnp.sum(changed)
         return d, jnp.where(met, cost, jnp.inf)
 
-    m = d0.shape[0]
+    m = d_lower.shape[0]
     if not sparse:
-        return fill(jnp.ones(m, bool))
+        return fill(None)
     supports = jnp.asarray(list(itertools.product([False, True], repeat=m)))   # (2^m, m)
     d, cost = jax.vmap(fill)(supports)
     best = jnp.argmin(cost)
@@ -79,32 +63,38 @@ def interval_move(d_lower, d_upper, coef, e0, lo, hi, wts: Weights, sparse: bool
 def knapsack_costs(d_lower, d_upper, coef, e0, lo, hi, feature_weight):
     """D of :func:`interval_move` without L0 for a batch of problems laid out features
     first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...), feature_weight (m,); +inf where
-    no point of the box meets the interval. The same arithmetic as interval_move, written
-    as elementwise operations over the batch (the m features and m² price comparisons
-    unrolled): XLA on CPU vectorises these over the batch, where vmapping interval_move
-    reduces over a minor axis of m."""
+    no point of the box meets the interval. Elementwise operations over the batch (the m
+    features and m² price comparisons unrolled): XLA on CPU vectorises these over the
+    batch, where vmapping interval_move reduces over a minor axis of m."""
+    moves, met = _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
+    return jnp.where(met, _sum(feature_weight[j] * jnp.abs(d) for j, d in enumerate(moves)), jnp.inf)
+
+
+def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=None):
+    """The fractional knapsack behind both: from the box point nearest the state, the
+    coordinates that move ``e0 + coef . d`` most per unit of weighted distance fill the
+    shortfall first (ties: the lower index), only the ``allowed`` ones (m,) where given.
+    Features first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...). Returns the move per
+    coordinate (a list of m (...) arrays) and whether it meets [lo, hi] (...)."""
     m = coef.shape[0]
-    w = [feature_weight[j] for j in range(m)]
     d0 = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
     g0 = e0 + _sum(coef[j] * d0[j] for j in range(m))
     down = g0 > hi
     shortfall = jnp.where(g0 < lo, lo - g0, jnp.where(down, g0 - hi, 0.0))
-    c = [jnp.where(down, -coef[j], coef[j]) for j in range(m)]
+    c = [jnp.where(down, -coef[j], coef[j]) for j in range(m)]      # moving c . d up by the shortfall
     slope = [jnp.abs(cj) for cj in c]
     room = [jnp.where(c[j] > 0, d_upper[j] - d0[j], jnp.where(c[j] < 0, d0[j] - d_lower[j], 0.0)) for j in range(m)]
     capacity = [jnp.where(slope[j] > 0, slope[j] * room[j], 0.0) for j in range(m)]
     safe_slope = [jnp.where(s > 0, s, 1.0) for s in slope]
-    price = [jnp.where(capacity[j] > 0, w[j] / safe_slope[j], jnp.inf) for j in range(m)]
-    cost = 0.0
+    price = [jnp.where(capacity[j] > 0, feature_weight[j] / safe_slope[j], jnp.inf) for j in range(m)]
+    cap = capacity if allowed is None else [jnp.where(allowed[j], capacity[j], 0.0) for j in range(m)]
+    moves = []
     for j in range(m):
-        # Coordinates cheaper than j (ties: the lower index) fill the shortfall first.
-        before = _sum(jnp.where((price[i] < price[j]) | ((price[i] == price[j]) & (i < j)), capacity[i], 0.0)
+        before = _sum(jnp.where((price[i] < price[j]) | ((price[i] == price[j]) & (i < j)), cap[i], 0.0)
                       for i in range(m) if i != j)
-        used = jnp.clip(shortfall - before, 0.0, capacity[j])
-        d = d0[j] + jnp.sign(c[j]) * jnp.where(slope[j] > 0, used / safe_slope[j], 0.0)
-        cost = cost + w[j] * jnp.abs(d)
-    met = (_sum(capacity) >= shortfall) & (lo <= hi)
-    return jnp.where(met, cost, jnp.inf)
+        used = jnp.clip(shortfall - before, 0.0, cap[j])
+        moves.append(d0[j] + jnp.sign(c[j]) * jnp.where(slope[j] > 0, used / safe_slope[j], 0.0))
+    return moves, (_sum(cap) >= shortfall) & (lo <= hi)
 
 
 def _sum(terms):
