@@ -99,8 +99,10 @@ def test_to_observation_gives_the_envs_observations_on_policy(on_policy_observat
     np.testing.assert_allclose(np.asarray(VIEW.to_observation(x[:12].reshape(3, 4, 6))),
                                back[:12].reshape(3, 4, 8), rtol=0, atol=1e-5)
     policy = policies.load("docking")
+    # Relative too: the network amplifies float32 round-off that XLA's fusion choices change
+    # between jax versions and CPUs (2.5e-6 relative seen on jax 0.12).
     np.testing.assert_allclose(np.asarray(jax.jit(VIEW.black_box(policy))(x[:256])),
-                               np.asarray(policy(back[:256])), rtol=0, atol=1e-5)
+                               np.asarray(policy(back[:256])), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("command, min_collided", [(_policy_command, 0), (_ramming_command, 500)])
@@ -109,7 +111,8 @@ def test_the_clearance_check_agrees_with_the_envs_collisions(command, min_collid
     assert collided.sum() >= min_collided
     clearance, clear = (np.asarray(a) for a in docking_pose_clearance(ENV, VIEW.from_observation(obs)))
     np.testing.assert_array_equal(clear, ~collided)
-    np.testing.assert_allclose(clearance[clear], obs[clear, 3], rtol=0, atol=1e-5)
+    # The hull's distance and the env's d_obs are computed along different float32 paths.
+    np.testing.assert_allclose(clearance[clear], obs[clear, 3], rtol=1e-5, atol=1e-5)
 
 
 def test_the_clearance_check_on_placed_poses():
