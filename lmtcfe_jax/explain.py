@@ -30,7 +30,7 @@ from lmtcfe_jax.problem import Weights, in_support, objective_of_error, within_s
 from lmtcfe_jax.sharding import across_processes, on_devices
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature
 from lmtcfe_jax.tree import FlatTree
-from lmtcfe_jax.validation import checked_inputs, is_concrete
+from lmtcfe_jax.validation import checked_devices, checked_inputs, is_concrete, rows_in_range, valid_problem
 
 
 class Status(enum.IntEnum):
@@ -39,8 +39,11 @@ class Status(enum.IntEnum):
     OK = 0               # at least one explanation
     NO_IMPROVEMENT = 1   # contrast mode: no changed state beats the state itself
     INFEASIBLE = 2       # no candidate leaf satisfies the constraints
-    INVALID_INPUT = 3    # the state (or its target, or the black box at it) is not finite
+    INVALID_INPUT = 3    # the state (or its target, or the black box at it) is not finite,
+                         # or (under jax.jit) a scale or bound is invalid
     UNREACHABLE = 4      # change mode: no candidate leaf can give the asked change
+    OUT_OF_RANGE = 5     # the state's problem overflows float32: J would exceed 1e30 with
+                         # its state, target or black-box output (validation.FLOAT32_SAFE)
 
 
 @flax.struct.dataclass
@@ -220,7 +223,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         leaf_chunk=leaf_chunk, solver=solver, min_change=min_change, change_outputs=change_outputs,
         change_direction=change_direction, target_band=target_band, support=support,
         support_margin=support_margin, min_support=min_support)
-    local = tuple(jax.local_devices() if devices is None else devices)
+    local = checked_devices(devices)
     if devices is None and jax.process_count() > 1 and is_concrete(args[1]):
         return across_processes(_explain, args, options, local)
     return on_devices(_explain, args, options, local, devices is None)
@@ -234,15 +237,18 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
     wts = Weights.of_scales(feature_scale, output_scale, quadratic, sparsity)
     if options.support == "data":
         tree = within_support(tree, options.support_margin * feature_scale, options.min_support)
-    x, finite = _finite_rows(tree, states)
+    finite = jnp.all(jnp.isfinite(states), axis=1)
+    y_ref, r, finite = _reference(tree, _solved_rows(tree, states, finite), target, finite, options)
+    finite = finite & valid_problem(cons, feature_scale, output_scale)
+    in_range = finite & rows_in_range(tree, states, r, y_ref, cons, feature_scale, output_scale, quadratic)
+    x, r = _solved_rows(tree, states, in_range), jnp.where(in_range[:, None], r, 0.0)
     state_leaf = tree.apply(x)
-    y_ref, r, finite = _reference(tree, x, target, finite, options)
     j_self = _objective_at_state(tree, x, r, state_leaf, wts, quadratic, options.contrast)
     search = functools.partial(branch_and_bound, tree, cons=cons, wts=wts,
                                curvature=leaf_curvature(tree.coef, wts.output), options=options)
     x_cf, leaf, obj, any_feasible = map_chunks(search, (x, r, state_leaf, j_self), options.state_chunk)
-    valid = jnp.isfinite(obj) & finite[:, None]
-    status = _status(valid, finite, any_feasible, options.mode)
+    valid = jnp.isfinite(obj) & in_range[:, None]
+    status = _status(valid, finite, in_range, any_feasible, options.mode)
     y_cf_bb = None if options.black_box is None else black_box_at(options.black_box, x_cf, valid, x, tree.num_outputs)
     correction = functools.partial(correct, tree, cons=cons, wts=wts, output_scale=output_scale, options=options)
     if options.correction_rounds:
@@ -262,11 +268,10 @@ def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic,
                         status, cons, wts, feature_scale, output_scale, options)
 
 
-def _finite_rows(tree, states):
-    """The states with non-finite rows replaced by the data centre (solved there, then
-    reported as invalid), and which rows are finite: (B, m), (B,)."""
-    finite = jnp.all(jnp.isfinite(states), axis=1)
-    return jnp.where(finite[:, None], states, (tree.data_lower + tree.data_upper) / 2), finite
+def _solved_rows(tree, states, usable):
+    """The states with the rows not ``usable`` (B,) replaced by the data centre (solved
+    there, then reported by their status; no inf or NaN reaches the solver): (B, m)."""
+    return jnp.where(usable[:, None], states, (tree.data_lower + tree.data_upper) / 2)
 
 
 def _reference(tree, x, target, finite, options):
@@ -286,13 +291,14 @@ def _objective_at_state(tree, x, r, state_leaf, wts, quadratic, contrast):
     return jnp.where(contrast, quadratic * jnp.sum(wts.output * self_e * self_e, axis=1), jnp.inf)
 
 
-def _status(valid, finite, any_feasible, mode):
+def _status(valid, finite, in_range, any_feasible, mode):
     """Each state's :class:`Status` from its explanations' validity: (B,) int32."""
     unexplained = (Status.NO_IMPROVEMENT if mode == "contrast" else Status.UNREACHABLE if mode == "change"
                    else Status.INFEASIBLE)
+    explained = jnp.where(valid[:, 0], Status.OK,
+                          jnp.where(any_feasible | (mode == "change"), unexplained, Status.INFEASIBLE))
     return jnp.where(~finite, Status.INVALID_INPUT,
-                     jnp.where(valid[:, 0], Status.OK,
-                               jnp.where(any_feasible | (mode == "change"), unexplained, Status.INFEASIBLE))).astype(jnp.int32)
+                     jnp.where(~in_range, Status.OUT_OF_RANGE, explained)).astype(jnp.int32)
 
 
 def _explanation(tree, states, x, r, target, y_ref, state_leaf, x_cf, leaf, obj, valid, y_cf_bb, status,

@@ -1,5 +1,9 @@
 """Checking explain()'s inputs, before any work: each bad argument a named error. Returns
-the arrays of the problem and its static :class:`ExplainOptions`."""
+the arrays of the problem and its static :class:`ExplainOptions`.
+
+What cannot be checked before the work (values traced under ``jax.jit``, each state's own
+values) is checked inside it, per state: :func:`valid_problem` and :func:`rows_in_range`
+give the rows explain() reports as INVALID_INPUT and OUT_OF_RANGE."""
 
 from __future__ import annotations
 
@@ -35,7 +39,7 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         raise ValueError(f"unknown mode {mode!r}, expected one of {MODES}")
     if ordering not in ORDERINGS:
         raise ValueError(f"unknown ordering {ordering!r}, expected one of {ORDERINGS}")
-    states = _as_float_array("states", states)
+    states = _as_float_array("states", states, per_state=True)
     if states.ndim != 2 or states.shape[1] != m:
         raise ValueError(f"expected states of shape (B, {m}), got {states.shape}")
     if states.shape[0] == 0:
@@ -50,9 +54,8 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
     if not (isinstance(num_explanations, (int, np.integer)) and 1 <= num_explanations <= num_candidates):
         raise ValueError(f"expected num_explanations in 1..{num_candidates} (the candidate leaves), got {num_explanations!r}")
     for name, value in (("alpha", alpha), ("beta", beta), ("sparsity", sparsity),
-                        ("target_tolerance", target_tolerance)):
-        if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
-            raise ValueError(f"expected {name} to be a finite number >= 0, got {value!r}")
+                        ("target_tolerance", target_tolerance), ("support_margin", support_margin)):
+        _check_weight(name, value)
     if mode == "change" and min_change is None:
         raise ValueError("change mode needs min_change: the least change of the output(s), in their units")
     if mode != "change" and (min_change is not None or change_outputs is not None or change_direction != "either"):
@@ -63,9 +66,6 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         raise ValueError("target_band makes the target tolerance a hard constraint: pass mode='target'")
     if support not in SUPPORTS:
         raise ValueError(f"unknown support {support!r}, expected one of {SUPPORTS}")
-    if not (isinstance(support_margin, (int, float, np.integer, np.floating)) and np.isfinite(support_margin)
-            and support_margin >= 0):
-        raise ValueError(f"expected support_margin to be a finite number >= 0 (feature scales), got {support_margin!r}")
     if not (isinstance(min_support, (int, np.integer)) and not isinstance(min_support, bool) and min_support >= 0):
         raise ValueError(f"expected min_support to be an int >= 0 (fitting samples), got {min_support!r}")
     if mode == "change" or target_band:
@@ -79,7 +79,7 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
     if mode == "target":
         if target is None:
             raise ValueError(f"target mode needs a target of shape ({n},) or ({B}, {n})")
-        target = _as_float_array("target", target)
+        target = _as_float_array("target", target, per_state=True)
         if target.shape == (n,):
             target = _array_module(target).broadcast_to(target, (B, n))
         if target.shape != (B, n):
@@ -130,12 +130,110 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
     if auto_chunk and num_candidates == L and options.uses_exact_bounds(n, m):
         options = dataclasses.replace(options, state_chunk=min(B, UNLOOPED_STATES))
     quadratic = np.float32(-alpha if mode == "contrast" else 0.0 if (mode == "change" or target_band) else beta)
+    _check_term_sizes(tree, constraints, f_scale, o_scale, quadratic, mode)
     return (tree, states, target, constraints, f_scale, o_scale, quadratic, np.float32(sparsity)), options
 
 
 def is_concrete(a) -> bool:
     """Whether ``a`` is a value, not a tracer (checks on values run only on concrete inputs)."""
     return not isinstance(a, jax.core.Tracer)
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+# The largest either term of J (distance, output) may reach over the input box; float32's
+# largest is 3.4e38, and the solver's sums, squares of steps and products of slopes need
+# the margin. Problems beyond it would overflow to inf and read as infeasible.
+FLOAT32_SAFE = 1e30
+
+
+def checked_devices(devices) -> tuple:
+    """explain()'s ``devices`` as a non-empty tuple of jax devices (None: the local ones)."""
+    if devices is None:
+        return tuple(jax.local_devices())
+    if isinstance(devices, jax.Device) or not hasattr(devices, "__iter__"):
+        raise TypeError(f"expected devices to be a sequence of jax devices, got {devices!r}")
+    devices = tuple(devices)
+    if not devices:
+        raise ValueError("expected devices to be a non-empty sequence of jax devices "
+                         "(leave it out for all local devices), got an empty one")
+    if not all(isinstance(d, jax.Device) for d in devices):
+        raise TypeError(f"expected devices to be jax devices, got {devices!r}")
+    return devices
+
+
+def valid_problem(cons: Constraints, feature_scale, output_scale):
+    """Whether scales and bounds hold what :func:`checked_inputs` checks on concrete values
+    (positive finite scales, no NaN bound, lower <= upper), for values traced under
+    ``jax.jit``: () bool."""
+    ok = jnp.all(jnp.isfinite(feature_scale) & (feature_scale > 0)) & jnp.all(
+        jnp.isfinite(output_scale) & (output_scale > 0))
+    for lower, upper in ((cons.input_lower, cons.input_upper), (cons.output_lower, cons.output_upper)):
+        ok = ok & jnp.all(lower <= upper)   # False where either is NaN
+    return ok
+
+
+def rows_in_range(tree, x, r, y_ref, cons: Constraints, feature_scale, output_scale, quadratic):
+    """Whether each state's problem stays within float32: both terms of J at most
+    FLOAT32_SAFE over the input box, counting the state's distance from the box, its
+    reference r (target) and the outputs at it (the tree's, the black box's y_ref).
+    x: (B, m), r, y_ref: (B, n) -> (B,) bool (False where a term is inf or NaN)."""
+    span, reach, lower, upper = _box_reach(tree, cons, jnp, jnp.float32)
+    outside = jnp.abs(x - jnp.clip(x, lower, upper))
+    far = jnp.maximum(jnp.maximum(reach, jnp.abs(tree.predict(x))), jnp.abs(y_ref)) + jnp.abs(r)
+    distance, output = _term_sizes(span + outside, far, feature_scale, output_scale, quadratic, jnp)
+    return (distance <= FLOAT32_SAFE) & (output <= FLOAT32_SAFE)
+
+
+def _box_reach(tree, cons, xp, dtype):
+    """The box J's terms are measured over (the input bounds, the tree's data bounds where
+    those are open): its widths (m,), the largest |y'| of any real leaf's model on it (n,),
+    and the box (m,), (m,)."""
+    f = lambda a: xp.asarray(a, dtype)
+    lower = xp.where(xp.isfinite(f(cons.input_lower)), f(cons.input_lower), f(tree.data_lower))
+    upper = xp.where(xp.isfinite(f(cons.input_upper)), f(cons.input_upper), f(tree.data_upper))
+    corner = xp.maximum(xp.abs(lower), xp.abs(upper))
+    reach = xp.abs(f(tree.intercept)) + xp.sum(xp.abs(f(tree.coef)) * corner, axis=-1)   # (L, n)
+    reach = xp.max(xp.where(xp.asarray(tree.leaf_mask)[:, None], reach, 0.0), axis=0)
+    return xp.abs(upper - lower), reach, xp.minimum(lower, upper), xp.maximum(lower, upper)
+
+
+def _term_sizes(span, far, feature_scale, output_scale, quadratic, xp):
+    """The largest distance term (moves of ``span`` (..., m)) and output term (outputs
+    ``far`` (..., n) from the reference) of J: (...), (...). The output term counts a
+    weight of at least 1: the modes without one (change, band) still square it."""
+    distance = xp.sum(span / feature_scale, axis=-1)
+    output = xp.maximum(xp.abs(quadratic), 1.0) * xp.sum((far / output_scale) ** 2, axis=-1)
+    return distance, output
+
+
+def _check_term_sizes(tree, cons, feature_scale, output_scale, quadratic, mode):
+    """ValueError naming the arguments where J's terms would exceed FLOAT32_SAFE over the
+    input box for any state (the per-state part is :func:`rows_in_range`'s)."""
+    if not all(is_concrete(a) for a in (tree.coef, cons.input_lower, cons.input_upper, feature_scale, output_scale)):
+        return   # traced: rows_in_range flags the states
+    span, reach, _, _ = _box_reach(tree, cons, np, np.float64)
+    distance, output = _term_sizes(span, reach, np.asarray(feature_scale, np.float64),
+                                   np.asarray(output_scale, np.float64), float(quadratic), np)
+    limit = f"beyond the {FLOAT32_SAFE:.0e} float32 leaves the solver (its largest value is {FLOAT32_MAX:.3g})"
+    if not distance <= FLOAT32_SAFE:
+        raise ValueError(f"feature_scale: the distance term of J, sum |x'_j - x_j| / feature_scale_j, reaches "
+                         f"{distance:.3g} over the input box, {limit}; raise feature_scale or narrow input_bounds")
+    if not output <= FLOAT32_SAFE:
+        weight = {"contrast": "alpha", "target": "beta"}.get(mode) if abs(quadratic) > 1 else None
+        term = f"{weight} * " if weight else ""
+        advice = f"lower {weight} or raise output_scale" if weight else "raise output_scale"
+        raise ValueError(f"output_scale: the output term of J, {term}sum ((y'_i - r_i) / output_scale_i)^2, reaches "
+                         f"{output:.3g} over the input box (the tree's outputs there reach {reach.max():.3g}), "
+                         f"{limit}; {advice}")
+
+
+def _check_weight(name, value) -> None:
+    """A weight or tolerance: a finite number >= 0 (numpy scalars too), within float32."""
+    if (isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating))
+            or not np.isfinite(value) or value < 0):
+        raise ValueError(f"expected {name} to be a finite number >= 0, got {value!r}")
+    if value > FLOAT32_MAX:
+        raise ValueError(f"{name}={value:g} is beyond float32's largest finite value {FLOAT32_MAX:.3g}")
 
 
 _DIRECTIONS = ("either", "up", "down")
@@ -176,7 +274,11 @@ def _count(name, value) -> int:
     return int(value)
 
 
-def _as_float_array(name, a):
+def _as_float_array(name, a, per_state=False):
+    """``a`` as float32. A finite value beyond float32's range is an error naming ``name``;
+    in the per-state arrays (states, targets) it becomes float32's largest value of its
+    sign, and :func:`rows_in_range` reports that state OUT_OF_RANGE (not INVALID_INPUT, as
+    an overflow to inf would)."""
     if isinstance(a, jax.core.Tracer):
         if not jnp.issubdtype(a.dtype, jnp.floating):
             raise TypeError(f"expected {name} to be a float array, got dtype {a.dtype}")
@@ -184,6 +286,11 @@ def _as_float_array(name, a):
     arr = np.asarray(a)
     if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise TypeError(f"expected {name} to be a numeric array, got dtype {arr.dtype}")
+    big = np.isfinite(arr) & (np.abs(arr) > FLOAT32_MAX)
+    if np.any(big):
+        if not per_state:
+            raise ValueError(f"{name}: {arr[big].flat[0]:g} is beyond float32's largest finite value {FLOAT32_MAX:.3g}")
+        arr = np.where(big, np.sign(arr) * FLOAT32_MAX, arr)
     return arr.astype(np.float32, copy=False)
 
 
@@ -226,9 +333,9 @@ def _scale(name, scale, size, default):
 
 
 def _immutable_mask(immutable, m) -> np.ndarray:
-    if immutable is None:
+    arr = np.asarray([] if immutable is None else immutable)
+    if arr.shape == (0,):   # no feature immutable (an empty list is a float array)
         return np.zeros(m, bool)
-    arr = np.asarray(immutable)
     if arr.dtype == bool:
         if arr.shape != (m,):
             raise ValueError(f"expected an immutable mask of shape ({m},), got {arr.shape}")
