@@ -167,7 +167,11 @@ def black_box_at(black_box, x_cf, use, x, n):
 
 
 def call_black_box(black_box, x, n):
-    y = jnp.asarray(black_box(x), jnp.float32)
+    y = black_box(x)
+    if not hasattr(y, "shape") or isinstance(y, (tuple, list)):   # jnp.asarray would stack a tuple silently
+        raise TypeError(f"expected black_box to return one array of shape (..., {n}) (the {n} outputs last), "
+                        f"got a {type(y).__name__}")
+    y = jnp.asarray(y, jnp.float32)
     if y.ndim == 1 and n == 1:
         y = y[:, None]
     if y.shape != (x.shape[0], n):
