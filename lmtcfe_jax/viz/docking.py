@@ -22,7 +22,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
-from lmtcfe_jax.envs.docking_geometry import docking_pose, docking_pose_clearance, docking_pose_feasibility
+from lmtcfe_jax.envs.docking_geometry import (DOCKING_POSE_TOLERANCE, docking_pose, docking_pose_clearance,
+                                              docking_pose_feasibility)
 from lmtcfe_jax.explain import Explanation, Status
 
 STATE_COLOUR = "#d62728"
@@ -133,6 +134,7 @@ def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, r
             changed = np.flatnonzero(np.abs(x_cf[i] - states[i]) > 1e-6)
             lines = [f"{names[j]}: {states[i, j]:+.2f} → {x_cf[i, j]:+.2f}" for j in changed[:4]]
             lines.append("pose consistent" if feasible else
+                         "pose outside the basin" if np.all(err <= DOCKING_POSE_TOLERANCE) else
                          f"pose inconsistent (Δd_obs {err[0]:.2f} m, Δψ_obs {err[1]:.2f} rad)")
             lines.append(f"hull clear ({clearance:.2f} m)" if clear else "hull touches a wall or obstacle")
         else:
@@ -143,7 +145,7 @@ def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, r
     handles = [Line2D([], [], color=STATE_COLOUR, lw=2.4, label="state, thrust there"),
                Line2D([], [], color=CF_COLOUR, lw=1.8, label="counterfactual pose, thrust there"),
                Line2D([], [], color="tab:green", ls=":", label="berth")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(3, cols), fontsize=8, frameon=False)
     fig.suptitle(title or "Docking: state (red) and counterfactual (black)", fontsize=9)
     if path is not None:
         fig.savefig(path, dpi=110)

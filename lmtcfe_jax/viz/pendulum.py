@@ -153,7 +153,7 @@ def plot_explanations(result: Explanation, view, indices=None, *, num: int = 6,
                       max_torque=max_torque, title=f"state {i}", text="\n".join(lines))
     handles = [Line2D([], [], color=STATE_COLOUR, lw=4, label="state, policy's torque there"),
                Line2D([], [], color=CF_COLOUR, lw=2, label="counterfactual, policy's torque there")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(2, cols), fontsize=8, frameon=False)
     fig.suptitle(title or "Pendulum: state (red) and counterfactual (black); arcs: torque "
                  f"(±{max_torque:g} N·m = ±{ARC_SPAN_DEG:.0f}°, counter-clockwise > 0)", fontsize=9)
     if path is not None:
