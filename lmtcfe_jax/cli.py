@@ -28,6 +28,12 @@ Applications (:mod:`lmtcfe_jax.apps`):
 Settings come from the application's defaults, then ``--config FILE``, then the options
 (``--set KEY=VALUE`` for any setting, the value read as YAML). An unknown key or a value
 of the wrong type is an error naming it.
+
+Every setting, file and the output folder are checked before the rollout and the
+explanation start; an error is one line on stderr and exit status 2 (``--debug`` shows
+the traceback of an unexpected one). A run writes its outputs as one set
+(:func:`lmtcfe_jax.files.output_set`): an interrupted or failed run leaves the previous
+run's results as they were.
 """
 
 from __future__ import annotations
@@ -37,16 +43,21 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import yaml
 
 from lmtcfe_jax import apps
 from lmtcfe_jax.apps import ConfigError
+from lmtcfe_jax.files import output_set
 
 # Options of ``lmtcfe explain`` and the setting each one sets.
 _OPTIONS = ("states", "mode", "min_change", "support", "target", "view", "feasibility", "immutable_obstacle",
             "num_explanations", "candidates", "alpha", "beta", "sparsity", "seed", "examples", "out")
+# What a run writes into --out: one set, so a run removes the files of the set it does not
+# write (a figure of the previous run beside new results would belong to another run).
+OUTPUT_FILES = ("results.npz", "summary.json", "figure.png", "explanations.csv", "explanations.md")
 
 
 def load_config(path: str | None, defaults: dict, sections: tuple[str, ...] | None = None) -> dict:
@@ -60,10 +71,12 @@ def load_config(path: str | None, defaults: dict, sections: tuple[str, ...] | No
     if path is None:
         return config
     try:
-        with open(path) as fh:
+        with open(path, encoding="utf-8") as fh:
             loaded = yaml.safe_load(fh) or {}
     except OSError as err:
         raise SystemExit(f"error: cannot read config {path}: {err.strerror or err}")
+    except UnicodeDecodeError as err:
+        raise SystemExit(f"error: {path} is not UTF-8 text ({err.reason} at byte {err.start})")
     except yaml.YAMLError as err:
         raise SystemExit(f"error: {path} is not valid YAML: {err}")
     if not isinstance(loaded, dict):
@@ -134,6 +147,8 @@ def _parser() -> argparse.ArgumentParser:
     progress.add_argument("--progress", dest="progress", action="store_true", default=None,
                           help="show a progress bar (default: when stderr is a terminal)")
     progress.add_argument("--no-progress", dest="progress", action="store_false")
+    ex.add_argument("--debug", action="store_true",
+                    help="show the traceback of an unexpected error (else one line)")
     return parser
 
 
@@ -182,19 +197,62 @@ class _Progress:
 
 
 def main(argv=None) -> int:
+    """``lmtcfe`` with the arguments ``argv``. Every error is a SystemExit with a one-line
+    message (unexpected ones too, unless ``--debug``); :func:`console_main` prints it and
+    exits 2."""
     args = _parser().parse_args(argv)
     app = apps.get(args.application)
-    config = build_config(args, app)
-    progress = _Progress(4, args.progress)
     try:
-        return _run(app, config, progress)
-    except ConfigError as err:
-        raise SystemExit(f"error: setting {err}")
-    finally:
-        progress.close()
+        config = build_config(args, app)
+        out = output_folder(apps.check_common(config)["out"], config)
+        progress = _Progress(4, args.progress)
+        try:
+            if out is None:
+                return _run(app, config, progress, None)
+            with output_set(out, OUTPUT_FILES) as staging:
+                code = _run(app, config, progress, str(staging))
+            print("wrote " + ", ".join(sorted(p.name for p in Path(out).iterdir() if p.name in OUTPUT_FILES))
+                  + f" to {out}")
+            return code
+        finally:
+            progress.close()
+    except ConfigError as err:   # its message starts with the setting's name
+        raise SystemExit(f"error: {err}") from None
+    except OSError as err:   # a file or folder that cannot be read or written
+        if args.debug:
+            raise
+        raise SystemExit(f"error: {err.strerror}: {err.filename}" if err.strerror and err.filename
+                         else f"error: {_one_line(err)}") from None
+    except Exception as err:
+        if args.debug:
+            raise
+        raise SystemExit(f"error: {_one_line(err)}") from None
 
 
-def _run(app, config: dict, progress: _Progress) -> int:
+def _one_line(err: Exception) -> str:
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}" if not isinstance(err, (ValueError, TypeError)) else text
+
+
+def output_folder(template: str | None, config: dict) -> str | None:
+    """The output folder: ``--out`` with its placeholders (``{view}``, ``{mode}``, any
+    setting that is a string or a number) filled in from ``config``; None for none."""
+    if template is None:
+        return None
+    fields = {k: v for k, v in config.items() if isinstance(v, (str, int, float)) and not isinstance(v, bool)}
+    try:
+        return template.format(**fields)
+    except KeyError as err:
+        raise ConfigError(f"out: unknown placeholder {{{err.args[0]}}} in {template!r}; "
+                          f"known: {', '.join('{' + k + '}' for k in sorted(fields))}") from None
+    except (ValueError, IndexError) as err:
+        raise ConfigError(f"out: {template!r} is not a valid folder template ({err}); "
+                          f"write braces as {{{{ and }}}}") from None
+
+
+def _run(app, config: dict, progress: _Progress, out: str | None) -> int:
+    """The job of ``app``: prepare it, explain its states twice (the second call timed),
+    print the summary and write the outputs into the folder ``out`` (None: nowhere)."""
     from lmtcfe_jax.explain import Status, explain
     from lmtcfe_jax.report import describe, format_summary, summarise
     import jax
@@ -212,10 +270,7 @@ def _run(app, config: dict, progress: _Progress) -> int:
           f"candidates={kwargs['candidates']}) on {devices} {jax.default_backend()} device(s) ...", flush=True)
     progress.stage("compiling + first explain call")
     start = time.perf_counter()
-    try:
-        result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
-    except (TypeError, ValueError) as err:
-        raise SystemExit(f"error: {err}")
+    result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
     first_call = time.perf_counter() - start
     progress.done()
     progress.stage("explain (timed second call)")
@@ -252,17 +307,13 @@ def _run(app, config: dict, progress: _Progress) -> int:
                                   output_names=job.output_phrases or job.output_names,
                                   output_units=job.output_units))
     progress.stage("writing results")
-    out = c["out"]
-    if out:
-        out = out.format(**{k: v for k, v in config.items() if isinstance(v, (str, int, float))})
+    if out is not None:
         arrays = job.arrays_extra(result) if job.arrays_extra is not None else {}
         write_results(out, result, summary, arrays)
         if job.tables is not None:
-            print("wrote " + " and ".join(job.tables(result, out)))
+            job.tables(result, out)
         if job.figure is not None:
-            path = os.path.join(out, "figure.png")
-            job.figure(result, path)
-            print(f"wrote {path}")
+            job.figure(result, os.path.join(out, "figure.png"))
     progress.done()
     return 0
 
@@ -284,7 +335,6 @@ def write_results(out_dir: str, result, summary: dict, extra_arrays: dict | None
     np.savez_compressed(os.path.join(out_dir, "results.npz"), **arrays)
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1, default=_json_default)
-    print(f"wrote {out_dir}/results.npz and {out_dir}/summary.json")
 
 
 def _json_default(value):
@@ -303,7 +353,16 @@ def console_main() -> int:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
-    return main()
+    try:
+        return main()
+    except SystemExit as err:
+        if isinstance(err.code, str):   # main's one-line errors; argparse's exit with 2 itself
+            print(err.code, file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print("interrupted: the output folder is as it was", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,12 +1,16 @@
 """The library's files: reading .npz files (trees, policies) without ever running code from
-them, and writing any file atomically."""
+them, writing any file atomically, and a set of files into a folder as one set."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import secrets
+import shutil
+import signal
 import stat
+import tempfile
 from pathlib import Path
 from typing import Iterator
 
@@ -96,6 +100,70 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
     """Write ``text`` to ``path`` atomically (see :func:`atomic_path`)."""
     with atomic_open(path, "w", encoding=encoding) as fh:
         fh.write(text)
+
+
+@contextlib.contextmanager
+def output_set(folder: str | os.PathLike, replaces: tuple[str, ...] = ()) -> Iterator[Path]:
+    """Write a set of files into ``folder`` as one set: all of them or none.
+
+    On entry, checks that ``folder`` is a folder (or does not exist yet) that can be
+    written, and creates an empty temporary folder beside it (so a run fails here, before
+    its work, where it could not write its results). Yields that temporary folder; the
+    block writes the files there. When the block ends normally the files move into
+    ``folder`` (the temporary folder is renamed onto it where it does not exist yet, else
+    each file is renamed in, with SIGINT and SIGTERM held back for those renames), and the
+    files named in ``replaces`` that the block did not write are removed from ``folder``
+    (they belong to the previous set). When the block raises (KeyboardInterrupt included),
+    the temporary folder is removed and ``folder`` is left as it was. Other files in
+    ``folder`` are never touched. Raises OSError (NotADirectoryError, PermissionError, ...)
+    naming the path where ``folder`` cannot be written."""
+    folder = Path(os.path.abspath(folder))
+    if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "the output folder exists and is not a folder", str(folder))
+    try:
+        if folder.exists():
+            with tempfile.TemporaryFile(dir=folder):   # writable (read-only folders and file systems fail here)
+                pass
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.partial-", dir=folder.parent))
+    except OSError as err:
+        raise type(err)(err.errno, f"cannot write the output folder ({err.strerror})", str(folder)) from err
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(staging, 0o777 & ~umask)   # mkdtemp's 0700 would become the folder's
+        yield staging
+        with _signals_held():
+            if not folder.exists():
+                os.rename(staging, folder)
+            else:
+                written = {p.name for p in staging.iterdir()}
+                for name in sorted(written):
+                    os.replace(staging / name, folder / name)
+                for name in set(replaces) - written:
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(folder / name)
+                staging.rmdir()
+        _fsync_folder(folder.parent)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back (delivered when the block ends) where the platform can
+    (POSIX, main thread), so a Ctrl-C cannot land between two renames of one set."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except (AttributeError, ValueError, OSError):   # no pthread_sigmask (Windows)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _fsync_folder(folder: Path) -> None:

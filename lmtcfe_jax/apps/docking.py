@@ -97,12 +97,9 @@ def prepare_docking(config: dict, progress=None) -> Job:
         raise ConfigError("immutable_obstacle and feasibility: pose act on d_obs and psi_obs of the obs "
                           "view; the pose view computes them from the pose (set view: obs)")
     figure_states = s.integer("figure_states", c["figure_states"], 0)
-    env, view, policy, tree, meta = load_docking(view_name, s.optional_path("policy", c["policy"]),
-                                                 s.optional_path("surrogate", c["surrogate"]))
+    env, view, policy, tree, meta = load_docking(view_name, s.optional_file("policy", c["policy"]),
+                                                 s.optional_file("surrogate", c["surrogate"]))
     black_box = jax.jit(view.black_box(policy))
-    s.say(progress, f"rolling out the docking policy for {c['states']} on-policy states")
-    observations = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
-    states = np.asarray(view.from_observation(observations))
     kwargs = s.explain_kwargs(c, black_box)
     kwargs.update(input_bounds=s.view_input_bounds(view, tree), target_tolerance=tol)
     if projection == "pose":
@@ -115,9 +112,14 @@ def prepare_docking(config: dict, progress=None) -> Job:
             raise ConfigError(f"output_bounds: expected null or 'actuators', got {c['output_bounds']!r}")
         lim = np.asarray(ACTION_SCALE, np.float32)
         kwargs["output_bounds"] = (-lim, lim)
-    if c["mode"] == "target":
-        kwargs["target"] = (target if target is not None
-                            else docking_targets(np.asarray(black_box(states)), thruster, shift))
+    if c["mode"] == "target" and target is not None:
+        kwargs["target"] = target
+    s.check_explain_options(tree, kwargs)
+    s.say(progress, f"rolling out the docking policy for {c['states']} on-policy states")
+    observations = docking_sampler(policy, env)(jax.random.PRNGKey(c["seed"]), c["states"])
+    states = np.asarray(view.from_observation(observations))
+    if c["mode"] == "target" and target is None:
+        kwargs["target"] = docking_targets(np.asarray(black_box(states)), thruster, shift)
     output_names = list(meta.get("output_names", ACTION_NAMES))
     output_units = list(meta.get("output_units", ACTION_UNITS))
     checks = _PhysicalChecks(env, view)

@@ -120,20 +120,22 @@ def prepare_pendulum(config: dict, progress=None) -> Job:
     tol = s.number("target_tolerance", c["target_tolerance"], 0.0)
     episode_length = s.integer("episode_length", c["episode_length"], 1)
     figure_states = s.integer("figure_states", c["figure_states"], 0)
-    view, policy, tree, meta = load_pendulum(view_name, s.optional_path("policy", c["policy"]),
-                                             s.optional_path("surrogate", c["surrogate"]))
+    view, policy, tree, meta = load_pendulum(view_name, s.optional_file("policy", c["policy"]),
+                                             s.optional_file("surrogate", c["surrogate"]))
     black_box = jax.jit(view.black_box(policy))
-    s.say(progress, f"rolling out the policy for {c['states']} on-policy states")
-    states = on_policy_states(policy, view, c["states"], c["seed"], episode_length)
     kwargs = s.explain_kwargs(c, black_box)
     kwargs.update(input_bounds=s.view_input_bounds(view, tree), target_tolerance=tol)
     if projection is not None:
         kwargs["feasibility"] = projection
     if c["output_bounds"] is not None:
         kwargs["output_bounds"] = _torque_bounds(c["output_bounds"])
-    if c["mode"] == "target":
-        kwargs["target"] = (target if target is not None
-                            else pendulum_targets(np.asarray(black_box(states)), shift))
+    if c["mode"] == "target" and target is not None:
+        kwargs["target"] = target
+    s.check_explain_options(tree, kwargs)
+    s.say(progress, f"rolling out the policy for {c['states']} on-policy states")
+    states = on_policy_states(policy, view, c["states"], c["seed"], episode_length)
+    if c["mode"] == "target" and target is None:
+        kwargs["target"] = pendulum_targets(np.asarray(black_box(states)), shift)
 
     def summary_extra(result):
         share = feasible_share(view, result)

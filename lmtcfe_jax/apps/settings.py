@@ -97,6 +97,15 @@ def optional_path(name, v) -> str | None:
     return None if v in (None, "", "none", "null") else str(v)
 
 
+def optional_file(name, v) -> str | None:
+    """The path of a file that exists, or None (see :func:`optional_path`)."""
+    path = optional_path(name, v)
+    if path is not None and not os.path.isfile(path):
+        raise ConfigError(f"{name}: {path!r} is not a file" if os.path.exists(path)
+                          else f"{name}: no such file {path!r}")
+    return path
+
+
 def target(v, n: int) -> np.ndarray | None:
     """``target``: null, or n numbers (one per output) as a float32 (n,) array."""
     if v is None:
@@ -112,11 +121,18 @@ def target(v, n: int) -> np.ndarray | None:
 
 
 def _candidates(v):
+    """``candidates``: "all" or a positive integer (a number of leaves; "12" from the
+    command line too)."""
     if v == "all":
         return "all"
-    if isinstance(v, str) and v.isdigit():
-        v = int(v)
-    return integer("candidates", v, 1)
+    if isinstance(v, str):
+        try:
+            v = int(v)
+        except ValueError:
+            pass
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ConfigError(f"candidates: expected 'all' or a positive integer (a number of leaves), got {v!r}")
+    return int(v)
 
 
 def _min_change(v, mode):
@@ -187,6 +203,29 @@ def explain_kwargs(c: dict, black_box) -> dict:
     return kwargs
 
 
+def check_explain_options(tree: FlatTree, kwargs: dict) -> None:
+    """The options of :func:`lmtcfe_jax.explain` checked as explain() checks them, on one
+    state (the tree's data centre) and, in target mode without one, a placeholder target:
+    a job fails here, before its rollout, where explain() would refuse its options.
+    Raises :class:`ConfigError` with explain()'s message."""
+    import inspect
+
+    from lmtcfe_jax.explain import explain
+    from lmtcfe_jax.validation import checked_inputs
+
+    arguments = {name: p.default for name, p in inspect.signature(explain).parameters.items()
+                 if p.kind is p.KEYWORD_ONLY}
+    arguments.update(kwargs)
+    del arguments["devices"]
+    if arguments["mode"] == "target" and arguments["target"] is None:
+        arguments["target"] = np.zeros(tree.num_outputs, np.float32)
+    centre = (np.asarray(tree.data_lower) + np.asarray(tree.data_upper)) / 2
+    try:
+        checked_inputs(tree, centre[None].astype(np.float32), **arguments)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+
+
 def view_input_bounds(view, tree):
     """Input bounds of explanations: the view's physical bounds intersected with the data
     the surrogate was fitted on (in the pendulum's xy view, the data bounds, which lie
@@ -228,6 +267,7 @@ def say(progress, text):
         progress(text)
 
 
-__all__ = ["CHANGE_DIRECTIONS", "ConfigError", "Job", "MODES", "SEARCH_DEFAULTS", "boolean", "check_common", "checked_surrogate", "choice",
-           "explain_kwargs", "fidelity_report", "integer", "number", "optional_path", "say",
+__all__ = ["CHANGE_DIRECTIONS", "ConfigError", "Job", "MODES", "SEARCH_DEFAULTS", "boolean", "check_common",
+           "check_explain_options", "checked_surrogate", "choice", "explain_kwargs", "fidelity_report", "integer",
+           "number", "optional_file", "optional_path", "say",
            "target", "view_input_bounds"]
