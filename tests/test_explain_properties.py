@@ -8,7 +8,9 @@ static configuration compiles once).
 * the same input gives bit-identical output;
 * a NaN/inf row gets Status.INVALID_INPUT and the other rows equal the result of
   explaining them without it;
-* padding the tree changes nothing.
+* padding the tree changes nothing;
+* a state's result does not depend on the other states of the batch or their order, in
+  every mode, with correction and target rounds.
 """
 
 from __future__ import annotations
@@ -233,3 +235,48 @@ def test_infeasible_immutable_state():
                           input_bounds=bounds, immutable=[0], sparsity=0.1, num_explanations=2))
     assert np.all(e["status"] == lm.Status.INFEASIBLE), e["status"]
     assert not e["valid"].any()
+
+
+_INDEPENDENCE_MODES = {
+    "contrast": dict(mode="contrast", sparsity=0.02),
+    "target": dict(mode="target", sparsity=0.02),
+    "change": dict(mode="change", min_change=0.5),
+    "target, correction and target rounds": dict(mode="target", black_box=_black_box, correction_rounds=1,
+                                                 target_rounds=2),
+    "change, correction and target rounds": dict(mode="change", min_change=0.5, black_box=_black_box,
+                                                 correction_rounds=1, target_rounds=2),
+}
+
+
+@settings(PROPS, max_examples=5)
+@given(st.sampled_from(sorted(_INDEPENDENCE_MODES)), st.integers(0, 2 ** 32 - 1), st.integers(0, B - 1))
+def test_a_states_result_does_not_depend_on_the_batch(mode, seed, row):
+    """A state's explanation is a function of the state, its target and the options: the
+    same bits in a batch in either order (the same program: a chunk's rows are solved
+    independently, padding and filler rows never write into real rows), and alone (a
+    one-row program: XLA may vectorise its float32 sums differently, so within 1e-6
+    there; leaves and statuses exact)."""
+    lm = explain_or_skip()
+    tree = _tree()
+    lo, hi = _box()
+    rng = np.random.default_rng(seed)
+    states = rng.uniform(lo, hi, (B, M)).astype(np.float32)
+    kw = dict(_INDEPENDENCE_MODES[mode])
+    target = None
+    if kw["mode"] == "target":
+        scale = np.asarray(tree.output_scale, np.float64)
+        target = (np.asarray(tree.predict(states)) + rng.uniform(-1, 1, (B, N)) * scale).astype(np.float32)
+    order = np.arange(B)[::-1]
+    batch = _as_np(lm.explain(tree, states, target=target, **kw))
+    reversed_ = _as_np(lm.explain(tree, states[order], target=None if target is None else target[order], **kw))
+    alone = _as_np(lm.explain(tree, states[row:row + 1], target=None if target is None else target[row:row + 1],
+                              **kw))
+    for k, v in batch.items():
+        if v is None:
+            continue
+        np.testing.assert_array_equal(v, reversed_[k][order], err_msg=f"{mode}: {k} changes with the order")
+        if v.dtype.kind == "f":
+            np.testing.assert_allclose(v[row:row + 1], alone[k], rtol=1e-6, atol=1e-6, equal_nan=True,
+                                       err_msg=f"{mode}: {k} alone")
+        else:
+            np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} alone")
