@@ -30,6 +30,12 @@ def map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
     """fn(*inputs, *outputs) -> outputs on the rows where ``selected`` (B,), gathered into
     chunks of ``chunk`` rows so the work follows how many are selected; the other rows
     keep ``outputs``."""
+    # Nothing selected (often so): not even the gathers.
+    return jax.lax.cond(jnp.any(selected), lambda: _map_selected_chunks(fn, inputs, outputs, selected, chunk),
+                        lambda: tuple(outputs))
+
+
+def _map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
     B = selected.shape[0]
     order = jnp.argsort(~selected, stable=True)                     # the selected rows first
     num = -(-B // chunk)

@@ -9,8 +9,9 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from lmtcfe_jax.batching import map_selected_chunks
 from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
-                                       solve_band, solve_change)
+                                       solve_band, solve_change, sum_in_order)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, feasible_box_offsets, leaf_problem,
@@ -66,10 +67,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     solve = jax.vmap(leaf_solver(options, cons), (0, None, 0))
     objectives = jax.vmap(objective, (0, 0, None))
     if options.distance_only and options.uses_exact_bounds(r.shape[1], m) and num_candidates == tree.num_leaves:
-        # Every leaf's optimum, computed features first from the leaf boxes (no per-state boxes).
-        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
-        bound = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
-        cand = jnp.broadcast_to(jnp.arange(tree.num_leaves, dtype=jnp.int32), bound.shape)
+        cand, bound = nearest_leaf_optima(tree, x, r, k, cons, wts, options)
         return _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve, objectives, options)
     cand = candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering)  # (S, K)
     K = cand.shape[1]
@@ -280,11 +278,66 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
                                  any_of=options.mode == "change")
 
 
+# Closed-form modes with at least NEAREST_FIRST_FEATURES features: each state's exact optima
+# are computed first in NEAREST_LEAVES leaves, its nearest by the cost of reaching their box;
+# the others only where one of them might beat those (on the shipped applications'
+# on-policy states 8 sufficed for 99.95% to 100%). With fewer features every leaf's optimum
+# costs about what its bound and the selection do.
+NEAREST_FIRST_FEATURES = 5
+NEAREST_LEAVES = 16
+# States whose nearest leaves do not settle them get every leaf's optimum, this many at a time.
+UNSETTLED_CHUNK = 64
+
+
+def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
+    """Each state's exact optima D (closed-form modes, no L0) in :data:`NEAREST_LEAVES` of
+    its leaves that hold its k best: its nearest leaves by the cost of reaching their box
+    (with an output range that can meet the requirement), where the next nearest leaf's
+    cost exceeds their k-th best D (no other leaf can then do better, nor tie); else the k
+    best of every leaf. Leaves in index order (so ties go to the lower index, as over every
+    leaf), with their D: (S, T) int32, (S, T)."""
+    d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
+    L = tree.num_leaves
+    T = min(NEAREST_LEAVES, L)
+    if T == L or x.shape[1] < NEAREST_FIRST_FEATURES:
+        optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
+        return jnp.broadcast_to(jnp.arange(L, dtype=jnp.int32), optima.shape), optima
+    reach = _reach_costs(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
+    neg_reach, nearest = jax.lax.top_k(-reach, T + 1)
+    leaves = jnp.sort(nearest[:, :T], axis=1)
+    take = lambda a: jnp.take_along_axis(a, leaves[None], axis=2)
+    optima = _leaf_optima(x, r, take(d_lower), take(d_upper), tree.coef[leaves], tree.intercept[leaves],
+                          jnp.take_along_axis(feasible, leaves, axis=1), cons, wts, options)
+    kth_best = -jax.lax.top_k(-optima, k)[0][:, k - 1]
+    settled = -neg_reach[:, T] > kth_best
+
+    def every_leaf(x, r, leaves, optima):
+        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
+        all_optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
+        best = jnp.sort(jax.lax.top_k(-all_optima, T)[1], axis=1)
+        return best, jnp.take_along_axis(all_optima, best, axis=1)
+
+    return map_selected_chunks(every_leaf, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK)
+
+
+def _asks(i, cons, options, out_lower, out_upper):
+    """The intervals [lo, hi] of output i's error the closed-form modes ask for, within its
+    output bounds (out_lower, out_upper: error bounds (S, 1, n)), and whether each is
+    asked: change, up then down; band, the band."""
+    if options.mode == "change":
+        asks = ((cons.change_up[i], jnp.inf, jnp.isfinite(cons.change_up[i])),
+                (-jnp.inf, -cons.change_down[i], jnp.isfinite(cons.change_down[i])))
+    else:
+        asks = ((-cons.band[i], cons.band[i], True),)
+    return [(jnp.maximum(lo, out_lower[..., i]), jnp.minimum(hi, out_upper[..., i]), asked) for lo, hi, asked in asks]
+
+
 def _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options):
     """D at each leaf's exact optimum (closed-form modes, no L0; see
     :func:`lmtcfe_jax.minimal_change.knapsack_costs`) from the boxes' offsets from the
-    states, features first (d_lower, d_upper (m, S, K)): (S, K), +inf where none. Change:
-    the cheapest asked (output, direction); band: the one output's band within its bounds."""
+    states, features first (d_lower, d_upper (m, S, K)), coef (K, n, m) or (S, K, n, m):
+    (S, K), +inf where none. Change: the cheapest asked (output, direction); band: the one
+    output's band within its bounds."""
     S, n = r.shape
     if coef.ndim == 3:
         coef, intercept = coef[None], intercept[None]
@@ -293,13 +346,32 @@ def _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, o
     for i in range(n):
         c = jnp.moveaxis(coef[..., i, :], -1, 0)                              # (m, S|1, K)
         e0 = jnp.sum(coef[..., i, :] * x[:, None, :], axis=-1) + intercept[..., i] - r[:, None, i]
-        if options.mode == "change":
-            asks = ((cons.change_up[i], jnp.inf, jnp.isfinite(cons.change_up[i])),
-                    (-jnp.inf, -cons.change_down[i], jnp.isfinite(cons.change_down[i])))
-        else:
-            asks = ((-cons.band[i], cons.band[i], True),)
-        for lo, hi, asked in asks:
-            cost = knapsack_costs(d_lower, d_upper, c, e0, jnp.maximum(lo, out_lower[..., i]),
-                                  jnp.minimum(hi, out_upper[..., i]), wts.feature)
+        for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
+            cost = knapsack_costs(d_lower, d_upper, c, e0, lo, hi, wts.feature)
             best = jnp.minimum(best, jnp.where(asked, cost, jnp.inf))
     return jnp.where(feasible, best, jnp.inf)
+
+
+def _reach_costs(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options):
+    """Lower bounds on :func:`_leaf_optima` (same arguments, coef (K, n, m)): the weighted
+    distance to each leaf's box, +inf where the output's range over the box misses every
+    asked interval (with a relative slack of 1e-5 for round-off, so a bound is never
+    above its optimum): (S, K)."""
+    S, n = r.shape
+    m = d_lower.shape[0]
+    near = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
+    cost = sum_in_order(wts.feature[j] * jnp.abs(near[j]) for j in range(m))
+    out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]
+    reachable = jnp.zeros(feasible.shape, bool)
+    for i in range(n):
+        c = coef[:, i, :].T[:, None, :]                                        # (m, 1, K)
+        e0 = jnp.sum(coef[None, :, i, :] * x[:, None, :], axis=-1) + intercept[None, :, i] - r[:, None, i]
+        # c_j * d over the box, 0 where c_j = 0 (whatever the box's extent).
+        ends = [(jnp.where(c[j] != 0, c[j] * d_lower[j], 0.0), jnp.where(c[j] != 0, c[j] * d_upper[j], 0.0))
+                for j in range(m)]
+        e_lo = e0 + sum_in_order(jnp.minimum(a, b) for a, b in ends)
+        e_hi = e0 + sum_in_order(jnp.maximum(a, b) for a, b in ends)
+        slack = 1e-5 * (jnp.abs(e0) + sum_in_order(jnp.maximum(jnp.abs(a), jnp.abs(b)) for a, b in ends))
+        for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
+            reachable = reachable | (asked & (e_hi + slack >= lo) & (e_lo - slack <= hi) & (lo <= hi))
+    return jnp.where(feasible & reachable, cost, jnp.inf)

@@ -67,7 +67,7 @@ def knapsack_costs(d_lower, d_upper, coef, e0, lo, hi, feature_weight):
     features and m² price comparisons unrolled): XLA on CPU vectorises these over the
     batch, where vmapping interval_move reduces over a minor axis of m."""
     moves, met = _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
-    return jnp.where(met, _sum(feature_weight[j] * jnp.abs(d) for j, d in enumerate(moves)), jnp.inf)
+    return jnp.where(met, sum_in_order(feature_weight[j] * jnp.abs(d) for j, d in enumerate(moves)), jnp.inf)
 
 
 def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=None):
@@ -78,7 +78,7 @@ def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=
     coordinate (a list of m (...) arrays) and whether it meets [lo, hi] (...)."""
     m = coef.shape[0]
     d0 = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
-    g0 = e0 + _sum(coef[j] * d0[j] for j in range(m))
+    g0 = e0 + sum_in_order(coef[j] * d0[j] for j in range(m))
     down = g0 > hi
     shortfall = jnp.where(g0 < lo, lo - g0, jnp.where(down, g0 - hi, 0.0))
     c = [jnp.where(down, -coef[j], coef[j]) for j in range(m)]      # moving c . d up by the shortfall
@@ -90,14 +90,14 @@ def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=
     cap = capacity if allowed is None else [jnp.where(allowed[j], capacity[j], 0.0) for j in range(m)]
     moves = []
     for j in range(m):
-        before = _sum(jnp.where((price[i] < price[j]) | ((price[i] == price[j]) & (i < j)), cap[i], 0.0)
+        before = sum_in_order(jnp.where((price[i] < price[j]) | ((price[i] == price[j]) & (i < j)), cap[i], 0.0)
                       for i in range(m) if i != j)
         used = jnp.clip(shortfall - before, 0.0, cap[j])
         moves.append(d0[j] + jnp.sign(c[j]) * jnp.where(slope[j] > 0, used / safe_slope[j], 0.0))
-    return moves, (_sum(cap) >= shortfall) & (lo <= hi)
+    return moves, (sum_in_order(cap) >= shortfall) & (lo <= hi)
 
 
-def _sum(terms):
+def sum_in_order(terms):
     """The sum of ``terms`` in order (0.0 for none)."""
     total = 0.0
     for t in terms:

@@ -2,11 +2,12 @@
 against an independent reference: every leaf's LP/MILP solved by scipy's HiGHS in
 float64, the best over the leaves; plus the properties every explanation must have."""
 
+import jax
 import numpy as np
 import pytest
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from lmtcfe_jax import FlatTree, Status, explain
+from lmtcfe_jax import FlatTree, Status, branch_and_bound, explain
 from lmtcfe_jax.synthetic import fit_tree, make_function
 
 RELATIVE = 1e-5
@@ -96,6 +97,7 @@ CASES = [  # (seed, m, n, leaves, sparsity, immutable)
     (2, 3, 2, 16, 0.0, None),
     (3, 4, 2, 20, 0.05, None),
     (4, 3, 3, 16, 0.1, [0]),
+    (5, 6, 2, 40, 0.0, None),    # m >= NEAREST_FIRST_FEATURES: the nearest leaves first
 ]
 
 
@@ -239,6 +241,33 @@ def test_bad_change_settings_are_named(kwargs, message):
     tree = _tree(2, 1, 8, 0)
     with pytest.raises((ValueError, TypeError), match=message):
         explain(tree, np.zeros((2, 2), np.float32), **kwargs)
+
+
+def test_nearest_leaves_first_equal_every_leaf(monkeypatch):
+    """The nearest-first search of the closed-form modes (m >= 5) gives the same bits as
+    every leaf's optimum, whether few states are settled by their nearest leaves (2 of
+    them) or most (16), in change mode and for the hard band."""
+    assert branch_and_bound.NEAREST_FIRST_FEATURES <= 6
+    states = np.random.default_rng(12).uniform(-1, 1, (150, 6)).astype(np.float32)
+    change_tree, band_tree = _tree(6, 3, 60, 12), _tree(6, 1, 60, 13)
+    runs = {
+        "change": (change_tree, dict(mode="change", min_change=0.3 * np.asarray(change_tree.output_scale),
+                                     change_direction="up")),
+        "band": (band_tree, dict(mode="target", target_band=True, target=np.asarray(band_tree.predict(states[::-1])),
+                                 target_tolerance=0.2)),
+    }
+    for name, (t, kwargs) in runs.items():
+        results = {}
+        for nearest in (10**6, 16, 2):
+            monkeypatch.setattr(branch_and_bound, "NEAREST_LEAVES", nearest)
+            jax.clear_caches()   # the constant is read when explain() is traced
+            results[nearest] = explain(t, states, support="data", state_chunk=64, **kwargs)
+        assert np.mean(np.asarray(results[16].status) == Status.OK) > 0.5, name
+        for nearest in (16, 2):
+            for field in ("x_cf", "objective", "leaf", "status"):
+                np.testing.assert_array_equal(np.asarray(getattr(results[nearest], field)),
+                                              np.asarray(getattr(results[10**6], field)), err_msg=(name, field))
+    jax.clear_caches()
 
 
 def test_change_mode_results_do_not_depend_on_the_batch():
