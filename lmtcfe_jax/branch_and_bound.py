@@ -287,6 +287,7 @@ NEAREST_FIRST_FEATURES = 5
 NEAREST_LEAVES = 16
 # States whose nearest leaves do not settle them get every leaf's optimum, this many at a time.
 UNSETTLED_CHUNK = 64
+MOSTLY_SETTLED = 0.5
 
 
 def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
@@ -317,7 +318,9 @@ def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
         best = jnp.sort(jax.lax.top_k(-all_optima, T)[1], axis=1)
         return best, jnp.take_along_axis(all_optima, best, axis=1)
 
-    return map_selected_chunks(every_leaf, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK)
+    # Where most states are unsettled, every leaf for all of them costs less than gathering.
+    return jax.lax.cond(jnp.mean(settled) < MOSTLY_SETTLED, lambda: every_leaf(x, r, leaves, optima),
+                        lambda: map_selected_chunks(every_leaf, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK))
 
 
 def _asks(i, cons, options, out_lower, out_upper):

@@ -245,8 +245,8 @@ def test_bad_change_settings_are_named(kwargs, message):
 
 def test_nearest_leaves_first_equal_every_leaf(monkeypatch):
     """The nearest-first search of the closed-form modes (m >= 5) gives the same bits as
-    every leaf's optimum, whether few states are settled by their nearest leaves (2 of
-    them) or most (16), in change mode and for the hard band."""
+    every leaf's optimum, in change mode and for the hard band: with the unsettled states
+    gathered (16 nearest leaves, some settled) and with every leaf for all (2 nearest)."""
     assert branch_and_bound.NEAREST_FIRST_FEATURES <= 6
     states = np.random.default_rng(12).uniform(-1, 1, (150, 6)).astype(np.float32)
     change_tree, band_tree = _tree(6, 3, 60, 12), _tree(6, 1, 60, 13)
@@ -258,9 +258,10 @@ def test_nearest_leaves_first_equal_every_leaf(monkeypatch):
     }
     for name, (t, kwargs) in runs.items():
         results = {}
-        for nearest in (10**6, 16, 2):
+        for nearest, mostly_settled in ((10**6, 0.5), (16, 0.0), (2, 1.01)):
             monkeypatch.setattr(branch_and_bound, "NEAREST_LEAVES", nearest)
-            jax.clear_caches()   # the constant is read when explain() is traced
+            monkeypatch.setattr(branch_and_bound, "MOSTLY_SETTLED", mostly_settled)
+            jax.clear_caches()   # the constants are read when explain() is traced
             results[nearest] = explain(t, states, support="data", state_chunk=64, **kwargs)
         assert np.mean(np.asarray(results[16].status) == Status.OK) > 0.5, name
         for nearest in (16, 2):
