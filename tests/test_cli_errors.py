@@ -87,6 +87,15 @@ def _partial_folders(parent: Path) -> list[str]:
     return [p.name for p in parent.iterdir() if ".partial-" in p.name]
 
 
+def _sigint_as_in_a_terminal():
+    """The child's SIGINT unblocked and at its default, as a command typed in a terminal
+    has it: a child inherits its parent's blocked and ignored signals (a Python started
+    with SIGINT ignored keeps ignoring it), and under the full suite's pytest-xdist workers
+    this test once saw the run ignore the SIGINT and finish (exit 0)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_an_interrupted_run_leaves_the_previous_results(tmp_path):
     """A real SIGINT to `python -m lmtcfe_jax.cli` while it explains: exit 130, the
     previous run's results byte for byte, no partial folder beside them."""
@@ -100,7 +109,8 @@ def test_an_interrupted_run_leaves_the_previous_results(tmp_path):
     assert {"results.npz", "summary.json"} <= set(before)
 
     run = subprocess.Popen(_command("synthetic", "--config", str(cfg), "--seed", "1", "--out", str(out)),
-                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=_sigint_as_in_a_terminal)
     try:
         for line in run.stdout:   # mid-run: the explanation has started
             if line.startswith("explaining"):
