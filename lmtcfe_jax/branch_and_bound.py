@@ -312,15 +312,18 @@ def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
     kth_best = -jax.lax.top_k(-optima, k)[0][:, k - 1]
     settled = -neg_reach[:, T] > kth_best
 
-    def every_leaf(x, r, leaves, optima):
-        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
+    def best_of_every_leaf(x, r, d_lower, d_upper, feasible):
         all_optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
         best = jnp.sort(jax.lax.top_k(-all_optima, T)[1], axis=1)
         return best, jnp.take_along_axis(all_optima, best, axis=1)
 
+    def gathered(x, r, leaves, optima):
+        return best_of_every_leaf(x, r, *feasible_box_offsets(tree, x, cons))
+
     # Where most states are unsettled, every leaf for all of them costs less than gathering.
-    return jax.lax.cond(jnp.mean(settled) < MOSTLY_SETTLED, lambda: every_leaf(x, r, leaves, optima),
-                        lambda: map_selected_chunks(every_leaf, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK))
+    return jax.lax.cond(jnp.mean(settled) < MOSTLY_SETTLED,
+                        lambda: best_of_every_leaf(x, r, d_lower, d_upper, feasible),
+                        lambda: map_selected_chunks(gathered, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK))
 
 
 def _asks(i, cons, options, out_lower, out_upper):
