@@ -145,7 +145,13 @@ def leaf_problem(tree: FlatTree, leaf: jax.Array, x: jax.Array, r: jax.Array,
 def objective(p: LeafProblem, x_new: jax.Array, wts: Weights) -> jax.Array:
     """J at ``x_new`` for one leaf problem (unbatched): () float32."""
     dx = x_new - p.x
-    return objective_of_error(dx, p.e0 + p.coef @ dx, wts)
+    return objective_of_error(dx, p.e0 + matvec(p.coef, dx), wts)
+
+
+def matvec(a: jax.Array, v: jax.Array) -> jax.Array:
+    """a @ v for a small matrix (..., n, m) and vector (..., m), as elementwise multiply and
+    sum (XLA on CPU runs tiny batched dots far slower than the fused arithmetic)."""
+    return jnp.sum(a * v[..., None, :], axis=-1)
 
 
 def objective_of_error(dx: jax.Array, e: jax.Array, wts: Weights) -> jax.Array:

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lmtcfe_jax.problem import LeafProblem, Weights, objective, single_output_move
+from lmtcfe_jax.problem import LeafProblem, Weights, matvec, objective, single_output_move
 
 
 # Refinement steps of the active set's free-block solve against the exact system: free
@@ -235,13 +235,13 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
                if feasibility is not None else (lambda d: d))
 
     def grad(d, mu_lo, mu_hi):
-        e = p.e0 + _matvec(p.coef, d)
+        e = p.e0 + matvec(p.coef, d)
         g_e = 2 * wts.quadratic * wts.output * e
         if output_bounded:
             over = jnp.maximum(0.0, e - p.e_upper + mu_hi / rho)
             under = jnp.maximum(0.0, p.e_lower - e + mu_lo / rho)
             g_e = g_e + rho * wts.output * (over - under)
-        return _matvec(p.coef.T, g_e)
+        return matvec(p.coef.T, g_e)
 
     def fista_round(carry, _):
         d, mu_lo, mu_hi = carry
@@ -295,8 +295,8 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     w = wts.feature
     d_lower, d_upper = p.lower - p.x, p.upper - p.x
     weighted = p.coef * wts.output[:, None]                              # V C: (n, m)
-    hessian = 2 * wts.quadratic * (p.coef.T @ weighted)
-    grad0 = 2 * wts.quadratic * (weighted.T @ p.e0)                      # grad of f at d = 0
+    hessian = 2 * wts.quadratic * jnp.sum(p.coef[:, :, None] * weighted[:, None, :], axis=0)
+    grad0 = 2 * wts.quadratic * matvec(weighted.T, p.e0)                # grad of f at d = 0
     e_tol = 1e-6 / jnp.sqrt(wts.output)
     finite_lo, finite_hi = jnp.isfinite(p.e_lower), jnp.isfinite(p.e_upper)
 
@@ -307,7 +307,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     pinned = at_zero | (d <= d_lower + eps) | (d >= d_upper - eps)
     d = jnp.where(at_zero, 0.0, jnp.where(d <= d_lower + eps, d_lower, jnp.where(d >= d_upper - eps, d_upper, d)))
     sign = jnp.sign(d)
-    e = p.e0 + _matvec(p.coef, d)
+    e = p.e0 + matvec(p.coef, d)
     if output_bounded:
         upper_active = finite_hi & (e >= p.e_upper - e_tol)
         lower_active = finite_lo & (e <= p.e_lower + e_tol) & ~upper_active
@@ -325,11 +325,11 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
             # arithmetic, far faster on CPU than a batched LAPACK LU of the whole KKT system).
             free = ~pinned
             exact = jnp.where(free[:, None] & free[None, :], hessian, 0.0) + jnp.diag(pinned.astype(hessian.dtype))
-            rhs = jnp.where(free, -w * sign - grad0 - _matvec(hessian, jnp.where(pinned, d, 0.0)), d)
+            rhs = jnp.where(free, -w * sign - grad0 - matvec(hessian, jnp.where(pinned, d, 0.0)), d)
             factor = _cholesky(exact + jnp.diag(ridge))
             solution = _cholesky_solve(factor, rhs)
             for _ in range(KKT_REFINEMENTS):
-                solution = solution + _cholesky_solve(factor, rhs - _matvec(exact, solution))
+                solution = solution + _cholesky_solve(factor, rhs - matvec(exact, solution))
             return solution, jnp.zeros(n, d.dtype)
         active = upper_active | lower_active
         bound = jnp.where(upper_active, jnp.where(finite_hi, p.e_upper, 0.0),
@@ -356,8 +356,8 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         high = jnp.where(sign < 0, jnp.minimum(d_upper, 0.0), d_upper)
         limit = jnp.where(step < 0, low, high)
         ratio = jnp.where(~pinned & (step != 0), (limit - d) / jnp.where(step != 0, step, 1.0), jnp.inf)
-        e_now = p.e0 + _matvec(p.coef, d)
-        e_step = _matvec(p.coef, step)
+        e_now = p.e0 + matvec(p.coef, d)
+        e_step = matvec(p.coef, step)
         out_limit = jnp.where(e_step > 0, p.e_upper, p.e_lower)
         inactive = ~(upper_active | lower_active)
         out_ratio = jnp.where(inactive & (e_step != 0) & jnp.isfinite(out_limit),
@@ -378,7 +378,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         lower_next = lower_active | (act_i & (e_step <= 0))
 
         # At a working-set optimum: release the constraint with the worst multiplier.
-        force = -(_matvec(hessian, d_next) + grad0 + _matvec(p.coef.T, jnp.where(upper_active | lower_active, mu, 0.0)))
+        force = -(matvec(hessian, d_next) + grad0 + matvec(p.coef.T, jnp.where(upper_active | lower_active, mu, 0.0)))
         at_zero = pinned & (d_next == 0) & (d_lower < 0) & (d_upper > 0)
         up_cost = jnp.where(d_next >= 0, w, -w)                          # d/dt of w|d| moving up
         down_cost = jnp.where(d_next <= 0, w, -w)
@@ -408,7 +408,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
                                   lambda s: (s[0] + 1, *body(s[0], s[1:])), state)
     x_new = _snap(p, wts, d)
     start = jnp.clip(x_start, p.lower, p.upper)
-    e_new, e_start = p.e0 + p.coef @ (x_new - p.x), p.e0 + p.coef @ (start - p.x)
+    e_new, e_start = p.e0 + matvec(p.coef, x_new - p.x), p.e0 + matvec(p.coef, start - p.x)
     ok_new = output_bounds_met(p, wts, e_new) | (not output_bounded)
     ok_start = output_bounds_met(p, wts, e_start) | (not output_bounded)
     better = ok_new & (~ok_start | (objective(p, x_new, wts) <= objective(p, start, wts)))
@@ -417,37 +417,37 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
 
 def _cholesky(a: jax.Array) -> jax.Array:
     """Lower Cholesky factor of a small symmetric positive definite (m, m) matrix, column
-    by column in elementwise arithmetic: (m, m), column j holding L[:, j]."""
+    by column in elementwise arithmetic: (m, m), column j holding L[:, j]. Each column's
+    update is one reduction, not a chain of multiply-subtracts: XLA on FMA CPUs fuses such
+    chains differently in a batch's last vector of lanes, so a state's bits would depend
+    on its place in the batch."""
     m = a.shape[0]
     rows = jnp.arange(m)
     columns = []
     for j in range(m):
         v = a[:, j]
-        for col in columns:
-            v = v - col * col[j]
+        if columns:
+            done = jnp.stack(columns, axis=1)                           # (m, j)
+            v = v - jnp.sum(done * done[j], axis=1)
         columns.append(jnp.where(rows >= j, v / jnp.sqrt(jnp.maximum(v[j], 1e-30)), 0.0))
     return jnp.stack(columns, axis=1)
 
 
 def _cholesky_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
     """x with L L^T x = b, for the factor L of :func:`_cholesky` and b (m,); both
-    substitutions column by column in elementwise arithmetic."""
+    substitutions entry by entry, each entry's update one reduction (as in
+    :func:`_cholesky`)."""
     m = b.shape[0]
-    y, rest = [], b
+    y = []
     for j in range(m):  # forward: L y = b
-        y.append(rest[j] / factor[j, j])
-        rest = rest - factor[:, j] * y[j]
-    x, rest = [None] * m, jnp.stack(y)
-    for j in reversed(range(m)):  # backward: L^T x = y; column j of L^T is row j of L
-        x[j] = rest[j] / factor[j, j]
-        rest = rest - factor[j, :] * x[j]
+        rest = b[j] - jnp.sum(factor[j, :j] * jnp.stack(y)) if y else b[j]
+        y.append(rest / factor[j, j])
+    x = [None] * m
+    for j in reversed(range(m)):  # backward: L^T x = y
+        later = jnp.stack(x[j + 1:]) if j + 1 < m else None
+        rest = y[j] - jnp.sum(factor[j + 1:, j] * later) if later is not None else y[j]
+        x[j] = rest / factor[j, j]
     return jnp.stack(x)
-
-
-def _matvec(a: jax.Array, v: jax.Array) -> jax.Array:
-    """a @ v for a small matrix, as elementwise multiply and sum (XLA on CPU runs tiny
-    batched dots far slower than the fused arithmetic)."""
-    return jnp.sum(a * v, axis=-1)
 
 
 def _snap(p: LeafProblem, wts: Weights, d: jax.Array) -> jax.Array:

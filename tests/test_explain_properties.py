@@ -280,3 +280,26 @@ def test_a_states_result_does_not_depend_on_the_batch(mode, seed, row):
                                        err_msg=f"{mode}: {k} alone")
         else:
             np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} alone")
+
+
+
+
+def test_a_docking_states_bits_do_not_depend_on_its_place_in_the_batch():
+    """On the shipped docking tree (m = 8, n = 5) the same 1,000 states in reverse order
+    give the same bits. The active set's KKT solves used to be chains of multiply-subtracts,
+    which XLA on FMA CPUs fused differently in a block's last vector of lanes: 3 of these
+    states changed bits with the order."""
+    lm = explain_or_skip()
+    from lmtcfe_jax import policies
+    tree, _ = policies.load_surrogate("docking")
+    lo, hi = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
+    rng = np.random.default_rng(0)
+    states = rng.uniform(lo, hi, (1000, lo.size)).astype(np.float32)
+    y = np.asarray(tree.predict(states))
+    target = (y + rng.uniform(-1, 1, y.shape) * np.asarray(tree.output_scale)).astype(np.float32)
+    order = np.arange(1000)[::-1]
+    batch = _as_np(lm.explain(tree, states, mode="target", target=target))
+    reversed_ = _as_np(lm.explain(tree, states[order], mode="target", target=target[order]))
+    for k, v in batch.items():
+        if v is not None:
+            np.testing.assert_array_equal(v, reversed_[k][order], err_msg=f"{k} changes with the order")
