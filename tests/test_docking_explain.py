@@ -187,7 +187,7 @@ def test_docking_figure_without_pyplot(env, sampler, tmp_path):
     result = explain(tree, states, mode="contrast", black_box=jax.jit(policy), immutable=[3, 4])
     fig = plot_explanations(result, env, num=2, path=tmp_path / "f.png")
     assert fig.canvas.manager is None                     # not a pyplot figure
-    assert len(fig.axes) == 2 and (tmp_path / "f.png").stat().st_size > 10000
+    assert len(fig.axes) == 4 and (tmp_path / "f.png").stat().st_size > 10000   # harbour and close-up per state
     ax = fig.axes[0]
     assert len(ax.patches) >= 2 + len(env.harbour["obstacles"])   # obstacles, berth, hulls
 

@@ -102,54 +102,76 @@ def pick_states(result: Explanation, num: int = 4) -> np.ndarray:
 
 def plot_explanations(result: Explanation, env, indices=None, *, num: int = 4, rank: int = 0,
                       title: str | None = None, path=None, view=None):
-    """A row of harbour panels, one per explained state (``indices``, default
-    :func:`pick_states`): the vessel at the state (red) with the policy's thrust there,
-    and at the pose of the counterfactual (black; dashed where that pose does not reproduce
-    the counterfactual's d_obs, ψ̃_obs, or where its hull touches a wall or obstacle) with
-    the policy's thrust at the counterfactual. ``view``: the feature view of ``result``
-    (default the 8 observations; the pose view's points are mapped to observations).
-    Writes a PNG to ``path`` when given; returns the Figure (no pyplot)."""
+    """Two rows of panels, a column per explained state (``indices``, default
+    :func:`pick_states`): the whole harbour, and a close-up around the vessel (a
+    counterfactual often moves it by centimetres, invisible at the basin's scale). Both
+    show the vessel at the state (red) with the policy's thrust there, and at the pose of
+    the counterfactual (black; dashed where that pose does not reproduce the
+    counterfactual's d_obs, ψ̃_obs, or where its hull touches a wall or obstacle) with the
+    policy's thrust at the counterfactual; the close-up lists the changed features.
+    ``view``: the feature view of ``result`` (default the 8 observations; the pose view's
+    points are mapped to observations). Writes a PNG to ``path`` when given; returns the
+    Figure (no pyplot)."""
     if indices is None:
         indices = pick_states(result, num)
     indices = [int(i) for i in np.atleast_1d(indices)]
     cols = max(1, len(indices))
-    fig = Figure(figsize=(3.6 * cols, 4.6), layout="constrained")
-    axes = fig.subplots(1, cols, squeeze=False)[0]
+    fig = Figure(figsize=(max(3.6 * cols, 6.4), 8.2), layout="constrained")   # room for the title
+    grid = fig.subplots(2, cols, squeeze=False)
     states = np.asarray(result.states)
     x_cf = np.asarray(result.x_cf[:, rank])
     names = ("x̃", "ỹ", "ψ̃", "d_obs", "ψ̃_obs", "u", "v", "r") if view is None else view.feature_names
+    units = ("m", "m", "rad", "m", "rad", "m/s", "m/s", "rad/s") if view is None else view.feature_units
     observe = (lambda x: x) if view is None else (lambda x: np.asarray(view.to_observation(x[None]))[0])
     y = np.asarray(result.reference_output)
     y_cf = np.asarray((result.y_cf_black_box if result.y_cf_black_box is not None
                        else result.y_cf_tree)[:, rank])
-    for ax, i in zip(axes, indices):
-        draw_harbour(ax, env)
+    for col, i in enumerate(indices):
         eta = docking_pose(env.berth, *states[i, :3])
-        draw_vessel(ax, env, eta, y[i], STATE_COLOUR, lw=2.4)
-        lines = []
+        eta_cf, dashed = None, False
         if bool(np.asarray(result.valid)[i, rank]):
             feasible, eta_cf, err = docking_pose_feasibility(env, observe(x_cf[i]))
             clearance, clear = (np.asarray(a) for a in docking_pose_clearance(env, x_cf[i, :3]))
-            draw_vessel(ax, env, eta_cf, y_cf[i], CF_COLOUR, dashed=not (bool(feasible) and bool(clear)))
+            dashed = not (bool(feasible) and bool(clear))
             changed = np.flatnonzero(np.abs(x_cf[i] - states[i]) > 1e-6)
-            lines = [f"{names[j]}: {states[i, j]:+.2f} → {x_cf[i, j]:+.2f}" for j in changed[:4]]
+            lines = [f"{names[j]}: {states[i, j]:+.3f} → {x_cf[i, j]:+.3f} {units[j]} "
+                     f"(Δ {x_cf[i, j] - states[i, j]:+.2g})" for j in changed[:4]]
             lines.append("pose consistent" if feasible else
                          "pose outside the basin" if np.all(err <= DOCKING_POSE_TOLERANCE) else
                          f"pose inconsistent (Δd_obs {err[0]:.2f} m, Δψ_obs {err[1]:.2f} rad)")
             lines.append(f"hull clear ({clearance:.2f} m)" if clear else "hull touches a wall or obstacle")
         else:
             lines = [f"no explanation ({Status(int(np.asarray(result.status)[i])).name.lower()})"]
-        ax.set_title(f"state {i}", fontsize=9)
-        ax.text(0.02, 0.02, "\n".join(lines), transform=ax.transAxes, fontsize=7,
-                va="bottom", ha="left", bbox=dict(facecolor="white", alpha=0.8, lw=0))
+        for ax in grid[:, col]:
+            draw_harbour(ax, env)
+            draw_vessel(ax, env, eta, y[i], STATE_COLOUR, lw=2.4)
+            if eta_cf is not None:
+                draw_vessel(ax, env, eta_cf, y_cf[i], CF_COLOUR, dashed=dashed)
+        grid[0, col].set_title(f"state {i}", fontsize=9)
+        _close_up(grid[1, col], env, eta, eta_cf)
+        grid[1, col].text(0.02, 0.02, "\n".join(lines), transform=grid[1, col].transAxes, fontsize=7,
+                          va="bottom", ha="left", bbox=dict(facecolor="white", alpha=0.8, lw=0))
     handles = [Line2D([], [], color=STATE_COLOUR, lw=2.4, label="state, thrust there"),
                Line2D([], [], color=CF_COLOUR, lw=1.8, label="counterfactual pose, thrust there"),
                Line2D([], [], color="tab:green", ls=":", label="berth")]
     fig.legend(handles=handles, loc="outside lower center", ncol=min(3, cols), fontsize=8, frameon=False)
-    fig.suptitle(title or "Docking: state (red) and counterfactual (black)", fontsize=9)
+    fig.suptitle(title or "Docking: state (red) and counterfactual (black); below, close to the vessel",
+                 fontsize=9)
     if path is not None:
         fig.savefig(path, dpi=110)
     return fig
+
+
+def _close_up(ax, env, eta, eta_cf) -> None:
+    """Limits of ``ax`` around the vessel at both poses, with room for the hull and the
+    thrust arrows (a hull length beyond each pose)."""
+    poses = np.array([p[:2] for p in (eta, eta_cf) if p is not None and np.all(np.isfinite(p))], float)
+    if poses.size == 0:
+        return
+    centre = (poses.min(axis=0) + poses.max(axis=0)) / 2
+    half = np.max(poses.max(axis=0) - poses.min(axis=0)) / 2 + env.params.length
+    ax.set_xlim(centre[1] - half, centre[1] + half)
+    ax.set_ylim(centre[0] - half, centre[0] + half)
 
 
 __all__ = ["ARROW_M_PER_N", "draw_harbour", "draw_vessel", "pick_states", "plot_explanations",
