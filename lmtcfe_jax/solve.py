@@ -444,8 +444,7 @@ def _cholesky_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
         y.append(rest / factor[j, j])
     x = [None] * m
     for j in reversed(range(m)):  # backward: L^T x = y
-        later = jnp.stack(x[j + 1:]) if j + 1 < m else None
-        rest = y[j] - jnp.sum(factor[j + 1:, j] * later) if later is not None else y[j]
+        rest = y[j] - jnp.sum(factor[j + 1:, j] * jnp.stack(x[j + 1:])) if j + 1 < m else y[j]
         x[j] = rest / factor[j, j]
     return jnp.stack(x)
 

@@ -282,9 +282,6 @@ def test_a_states_result_does_not_depend_on_the_batch(mode, seed, row):
             np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} alone")
 
 
-
-
-
 def test_a_docking_states_result_does_not_depend_on_its_place_in_the_batch():
     """On the shipped docking tree (m = 8, n = 5) the same 1,000 states in reverse order
     give the same leaves and statuses, and x_cf and J within float32 rounding. The bits
