@@ -10,6 +10,7 @@ package stays quick and prints nothing.
 
 import importlib as _importlib
 
+from lmtcfe_jax.compilation import COMPILER_OPTIONS
 from lmtcfe_jax.explain import Explanation, Status, explain
 from lmtcfe_jax.fidelity import FidelityReport
 from lmtcfe_jax.fit import LinearModelTreeRegressor
@@ -21,7 +22,7 @@ from lmtcfe_jax.tree import FlatTree, FlatTreeFormatError
 _LAZY_SUBMODULES = ("apps", "envs", "feasibility", "policies", "report", "synthetic", "views",
                     "viz")
 
-__all__ = ["Explanation", "FlatTree", "FlatTreeFormatError", "SolverOptions", "Status", "explain",
+__all__ = ["COMPILER_OPTIONS", "Explanation", "FlatTree", "FlatTreeFormatError", "SolverOptions", "Status", "explain",
            "FidelityReport", "LinearModelTreeRegressor", "fit_surrogate"]
 
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 from lmtcfe_jax.batching import map_chunks, map_selected_chunks
 from lmtcfe_jax.branch_and_bound import branch_and_bound
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.correction import TARGET_CHUNK, black_box_at, call_black_box, correct, requirement_miss
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.minimal_change import change_margin
@@ -229,7 +230,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
     return on_devices(_explain, args, options, local, devices is None)
 
 
-@functools.partial(jax.jit, static_argnames="options")
+@jit(static_argnames="options")
 def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
              options: ExplainOptions) -> Explanation:
     """The pipeline over one device's batch: reference outputs, branch and bound per chunk

@@ -25,7 +25,6 @@ split, and children of leaves that never get split are dropped.
 
 from __future__ import annotations
 
-import functools
 import heapq
 import numbers
 
@@ -36,6 +35,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.tree import FlatTree, leaf_support
 
 try:  # scikit-learn >= 1.6
@@ -440,7 +440,7 @@ def _split_objectives(H, p, n, ridge):
     return J, count, total[:, :, 0]
 
 
-@jax.jit
+@jit
 def _best_splits(J, count, total, group_mask, min_leaf, fraction):
     """Best split of each node from ``_split_objectives``; group_mask: (G, ms).
 
@@ -470,7 +470,7 @@ def _best_splits(J, count, total, group_mask, min_leaf, fraction):
                                        best_bin.astype(J.dtype), sse], axis=1), total], axis=1)
 
 
-@functools.partial(jax.jit, static_argnames=("p", "n", "slots", "num_bins", "chunk"))
+@jit(static_argnames=("p", "n", "slots", "num_bins", "chunk"))
 def _expand(Z, Ys, bins, idx, seg, num_chunks, sources, columns, has_parent, small_is_left,
             ridge, *, p, n, slots, num_bins, chunk):
     """Children of ``slots`` splits at once: bin moments of each split's smaller child (rows

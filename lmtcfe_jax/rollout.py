@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.compilation import jit
+
 # Episodes that end: batches of a power of two episodes (few compiled shapes), sized for
 # about STATES_PER_EPISODE kept states each, within [MIN_EPISODES, MAX_EPISODES].
 STATES_PER_EPISODE = 40
@@ -33,7 +35,7 @@ def rollout_program(policy: Callable, env, step: Callable, steps: int):
     ends is active throughout). Cached per (policy, env, step, steps), so samplers made
     again for the same policy and env reuse the compiled program."""
 
-    @functools.partial(jax.jit, static_argnums=1)
+    @jit(static_argnums=1)
     def visited(key, episodes):
         state = jax.vmap(env.reset)(jax.random.split(key, episodes))
 

@@ -15,6 +15,7 @@ import numpy as np
 from sklearn.base import clone
 from tqdm.auto import tqdm
 
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.fidelity import FidelityReport
 from lmtcfe_jax.fit import LinearModelTreeRegressor
 from lmtcfe_jax.tree import FlatTree
@@ -30,7 +31,7 @@ def label(black_box: Callable, X, *, num_features: int | None = None,
         raise ValueError(f"expected states of shape (B, {num_features or 'm'}), got {X.shape}")
     if not np.all(np.isfinite(X)):
         raise ValueError("the sampler returned NaN or inf states")
-    f = jax.jit(black_box)
+    f = jit(black_box)
     out = [np.asarray(f(X[i:i + _CHUNK]), np.float64) for i in range(0, len(X), _CHUNK)]
     Y = np.concatenate(out).reshape(len(X), -1) if out else np.zeros((0, num_outputs or 0))
     if num_outputs is not None and Y.shape[1] != num_outputs:

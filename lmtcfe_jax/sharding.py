@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.batching import pad_rows
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.options import ExplainOptions
 
 
@@ -57,5 +58,5 @@ def _sharded_program(program: Callable, devices: tuple, has_target: bool, option
     rows, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
     specs = (whole, rows, rows if has_target else None) + (whole,) * 5
     # check_vma off: the solver's loops start from constants that are not per-shard typed.
-    return jax.jit(jax.shard_map(functools.partial(program, options=options), mesh=mesh,
+    return jit(jax.shard_map(functools.partial(program, options=options), mesh=mesh,
                                  in_specs=specs, out_specs=rows, check_vma=False))

@@ -1,12 +1,14 @@
 """explain(): argument checking, use inside a user's jit, black-box verification, CLI."""
 
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lmtcfe_jax import Status, explain
+from lmtcfe_jax import COMPILER_OPTIONS, Status, explain
 from lmtcfe_jax.synthetic import fit_tree, make_function
 
 M, N = 3, 2
@@ -67,10 +69,11 @@ def test_malformed_states(setup):
         explain("tree", states)
 
 
-def test_inside_a_users_jit_equals_eager(setup):
+@pytest.mark.parametrize("compiler_options", [None, COMPILER_OPTIONS], ids=["plain jit", "the library's options"])
+def test_inside_a_users_jit_equals_eager(setup, compiler_options):
     f, tree, states = setup
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=compiler_options)
     def evaluation_step(tree, states, target):
         result = explain(tree, states, mode="target", target=target, black_box=f, num_explanations=2)
         return result.objective, result.x_cf, result.status

@@ -20,7 +20,8 @@ EXPLAIN = "explain"
 
 # Bottom to top. "" is the package itself (lmtcfe_jax/__init__.py, the public names).
 LAYERS = [
-    ("environments and data", {"envs", "views", "tree", "files", "feasibility", "synthetic", "policies"}),
+    ("environments and data", {"compilation", "envs", "views", "tree", "files", "feasibility", "synthetic",
+                                "policies"}),
     ("solver pieces", {"problem", "solve", "ordering", "fit", "sampling", "fidelity", "rollout"}),
     ("explain", {EXPLAIN, ""}),
     ("presentation", {"report", "viz"}),

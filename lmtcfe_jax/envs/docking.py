@@ -43,6 +43,7 @@ import numpy as np
 import yaml
 from flax import struct
 
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.envs import vessel as vs
 from lmtcfe_jax.envs.base import PureJaxEnv, State
 
@@ -287,7 +288,7 @@ def evaluate(env: DockingEnv, command_fn, key, episodes: int, episode_length: in
     final_heading_error (rad), final_speed, initial eta (episodes, 3)."""
     T = env.episode_length if episode_length is None else int(episode_length)
 
-    @jax.jit
+    @jit
     def run(key):
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))

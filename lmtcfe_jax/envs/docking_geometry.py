@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.envs.docking import VesselState, hull_in_world
 
 DOCKING_POSE_TOLERANCE = (0.05, 0.05)   # m, rad: |d_obs|, |ψ̃_obs| mismatch still feasible
@@ -105,7 +106,7 @@ def _observe_at_rest(env, jitted: bool = False):
     if key not in _OBSERVE_CACHE:
         def f(eta):
             return jax.vmap(lambda e: env.observe(VesselState(eta=e, nu=jnp.zeros(3, jnp.float32))))(eta)
-        _OBSERVE_CACHE[key] = (env, f, jax.jit(f))
+        _OBSERVE_CACHE[key] = (env, f, jit(f))
     return _OBSERVE_CACHE[key][2 if jitted else 1]
 
 
@@ -184,7 +185,7 @@ def docking_pose_clearance(env, x):
     is not finite."""
     key = id(env)
     if key not in _CLEARANCE_CACHE:
-        _CLEARANCE_CACHE[key] = (env, jax.jit(_clearance_program(env)))
+        _CLEARANCE_CACHE[key] = (env, jit(_clearance_program(env)))
     return _CLEARANCE_CACHE[key][1](x)
 
 

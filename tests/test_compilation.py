@@ -1,0 +1,45 @@
+"""lmtcfe_jax.compilation.jit: the library's programs compile without YNNPACK fusions when
+they are programs of their own, and still trace inside other programs (where jax refuses
+compiler options)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lmtcfe_jax import COMPILER_OPTIONS
+from lmtcfe_jax.compilation import jit
+
+
+def leaf_outputs(coef, x):
+    """(S, L): each state's output in each leaf, a sum over a small last axis (the pattern
+    jax >= 0.10 hands to YNNPACK on CPU)."""
+    return jnp.sum(coef[None] * x[:, None, :], axis=-1)
+
+
+def arrays():
+    coef = jax.random.normal(jax.random.PRNGKey(0), (312, 6))
+    x = jax.random.normal(jax.random.PRNGKey(1), (512, 6))
+    return coef, x
+
+
+def test_the_options_leave_no_ynnpack_fusion():
+    compiled = jax.jit(leaf_outputs, compiler_options=COMPILER_OPTIONS).lower(*arrays()).compile()
+    assert "__ynn_fusion" not in compiled.as_text()
+
+
+def test_a_library_program_runs_on_its_own_and_inside_jit_vmap_and_grad():
+    coef, x = arrays()
+    program = jit(leaf_outputs)
+    alone = np.asarray(program(coef, x))
+    np.testing.assert_allclose(alone, np.asarray(leaf_outputs(coef, x)), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.jit(program)(coef, x)), alone, rtol=1e-6, atol=1e-6)
+    rows = jax.vmap(program, in_axes=(None, 0))(coef, x[:, None, :])[:, 0]
+    np.testing.assert_allclose(np.asarray(rows), alone, rtol=1e-6, atol=1e-6)
+    gradient = jax.grad(lambda c: jnp.sum(program(c, x)))(coef)
+    np.testing.assert_allclose(np.asarray(gradient), np.broadcast_to(np.asarray(jnp.sum(x, 0)), coef.shape),
+                               rtol=1e-4, atol=1e-4)
+
+
+def test_static_arguments_pass_through():
+    program = jit(lambda x, power: x ** power, static_argnames="power")
+    assert float(program(jnp.float32(3.0), power=2)) == 9.0
