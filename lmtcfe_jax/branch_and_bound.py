@@ -37,7 +37,7 @@ def candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
         lower, upper, ok = jax.vmap(lambda xi: boxes(jnp.arange(L), xi))(x)
         key = jnp.where(ok, box_distance(x, lower, upper, wts.feature), jnp.inf)
     # top_k keeps the lower index first among equal keys.
-    _, idx = jax.lax.top_k(-key.astype(jnp.float32), num_candidates)
+    _, idx = top_k(-key.astype(jnp.float32), num_candidates)
     return idx.astype(jnp.int32)
 
 
@@ -102,11 +102,11 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         then every state's second, ... (at most ``per_state`` each). The (owner, position)
         pairs are distinct, picked or not. Returns picked, owner, offset (its rank among the
         state's), position (its column in cand)."""
-        neg_bound, nearest = jax.lax.top_k(-eligible, per_state)          # (S, per_state), by bound
+        neg_bound, nearest = top_k(-eligible, per_state)          # (S, per_state), by bound
         open_count = jnp.sum(-neg_bound < threshold(best_j)[:, None], axis=1)
         offsets = jnp.arange(per_state)
         key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None], never)
-        neg_key, flat = jax.lax.top_k(-key.reshape(-1), count)
+        neg_key, flat = top_k(-key.reshape(-1), count)
         owner, offset = flat // per_state, flat % per_state
         return neg_key > -never, owner, offset, nearest[owner, offset]
 
@@ -124,7 +124,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         new_j = jnp.full((S, depth), jnp.inf).at[owner, offset].min(j)
         new_x = jnp.zeros((S, depth, m), x.dtype).at[owner, offset].set(x_new)
         new_leaf = jnp.full((S, depth), -1, jnp.int32).at[owner, offset].set(leaves)
-        neg, top = jax.lax.top_k(-jnp.concatenate([best_j, new_j], axis=1), k)
+        neg, top = top_k(-jnp.concatenate([best_j, new_j], axis=1), k)
         best_x = jnp.take_along_axis(jnp.concatenate([best_x, new_x], axis=1), top[..., None], axis=1)
         best_leaf = jnp.take_along_axis(jnp.concatenate([best_leaf, new_leaf], axis=1), top, axis=1)
         # Unpicked pairs keep their bound.
@@ -164,11 +164,19 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
                                             remaining, unrefined, best_j, waiting)
         return remaining, unrefined, best_j, best_x, best_leaf
 
-    _, first = jax.lax.top_k(-bound, min(leaf_chunk, K))
+    _, first = top_k(-bound, min(leaf_chunk, K))
     unrefined = jnp.ones_like(feasible).at[state_ids[:, None], first].set(False)
     _, _, best_j, best_x, best_leaf = jax.lax.while_loop(
         lambda carry: is_open(carry[0], carry[2]), body, (init[0], unrefined) + init[1:])
     return best_x, best_leaf, best_j, jnp.isfinite(jnp.min(bound, axis=1))
+
+
+def top_k(values: jax.Array, k: int):
+    """``jax.lax.top_k`` behind an optimization barrier. XLA on CPU runs a top_k as its
+    TopK call only where the users take leading slices of both outputs; folded into other
+    slices (the (k+1)-th value apart, say) it becomes a stable sort of every row, 13x slower
+    for 17 of 312 (docs/performance.md, "top_k")."""
+    return jax.lax.optimization_barrier(jax.lax.top_k(values, k))
 
 
 def lowest(bound: jax.Array) -> jax.Array:
@@ -211,14 +219,14 @@ def _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve
     """Where each bound is its leaf's optimum: no search, the k best leaves by bound solved
     (each solve checked by ``usable_points``). Returns as :func:`branch_and_bound`."""
     S, m = x.shape
-    position = lowest(bound) if k == 1 else jax.lax.top_k(-bound, k)[1]   # (S, k)
+    position = lowest(bound) if k == 1 else top_k(-bound, k)[1]   # (S, k)
     owner, position = jnp.repeat(jnp.arange(S), k), position.reshape(-1)
     leaves = cand[owner, position]
     sub = problem(tree, leaves, x[owner], r[owner], cons)
     x_new = solve(sub, wts, curvature[leaves])
     j = objectives(sub, x_new, wts)
     ok = sub.feasible & jnp.isfinite(bound[owner, position]) & usable_points(sub, x_new, x[owner], wts, options, cons)
-    neg, top = jax.lax.top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
+    neg, top = top_k(-jnp.where(ok, j, jnp.inf).reshape(S, k), k)
     best_x = jnp.take_along_axis(x_new.reshape(S, k, m), top[..., None], axis=1)
     return (best_x, jnp.take_along_axis(leaves.reshape(S, k), top, axis=1), -neg,
             jnp.isfinite(jnp.min(bound, axis=1)))
@@ -304,17 +312,17 @@ def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
         optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
         return jnp.broadcast_to(jnp.arange(L, dtype=jnp.int32), optima.shape), optima
     reach = _reach_costs(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
-    neg_reach, nearest = jax.lax.top_k(-reach, T + 1)
+    neg_reach, nearest = top_k(-reach, T + 1)
     leaves = jnp.sort(nearest[:, :T], axis=1)
     take = lambda a: jnp.take_along_axis(a, leaves[None], axis=2)
     optima = _leaf_optima(x, r, take(d_lower), take(d_upper), tree.coef[leaves], tree.intercept[leaves],
                           jnp.take_along_axis(feasible, leaves, axis=1), cons, wts, options)
-    kth_best = -jax.lax.top_k(-optima, k)[0][:, k - 1]
+    kth_best = -top_k(-optima, k)[0][:, k - 1]
     settled = -neg_reach[:, T] > kth_best
 
     def best_of_every_leaf(x, r, d_lower, d_upper, feasible):
         all_optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
-        best = jnp.sort(jax.lax.top_k(-all_optima, T)[1], axis=1)
+        best = jnp.sort(top_k(-all_optima, T)[1], axis=1)
         return best, jnp.take_along_axis(all_optima, best, axis=1)
 
     def gathered(x, r, leaves, optima):
