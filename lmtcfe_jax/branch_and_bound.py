@@ -176,7 +176,8 @@ def top_k(values: jax.Array, k: int):
     TopK call only where the users take leading slices of both outputs; folded into other
     slices (the (k+1)-th value apart, say) it becomes a stable sort of every row, 13x slower
     for 17 of 312 (docs/performance.md, "top_k")."""
-    return jax.lax.optimization_barrier(jax.lax.top_k(values, k))
+    # One barrier per output: a barrier over the pair crashed XLA 0.10.2's partitioner on 4 devices.
+    return tuple(jax.lax.optimization_barrier(out) for out in jax.lax.top_k(values, k))
 
 
 def lowest(bound: jax.Array) -> jax.Array:
