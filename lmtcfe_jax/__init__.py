@@ -22,8 +22,8 @@ from lmtcfe_jax.tree import FlatTree, FlatTreeFormatError
 _LAZY_SUBMODULES = ("apps", "envs", "feasibility", "policies", "report", "synthetic", "views",
                     "viz")
 
-__all__ = ["COMPILER_OPTIONS", "Explanation", "FlatTree", "FlatTreeFormatError", "SolverOptions", "Status", "explain",
-           "FidelityReport", "LinearModelTreeRegressor", "fit_surrogate"]
+__all__ = ["COMPILER_OPTIONS", "Explanation", "FlatTree", "FlatTreeFormatError", "SolverOptions", "Status",
+           "explain", "FidelityReport", "LinearModelTreeRegressor", "fit_surrogate"]
 
 
 def __getattr__(name: str):

@@ -172,11 +172,11 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
 
 
 def top_k(values: jax.Array, k: int):
-    """``jax.lax.top_k`` behind an optimization barrier. XLA on CPU runs a top_k as its
-    TopK call only where the users take leading slices of both outputs; folded into other
-    slices (the (k+1)-th value apart, say) it becomes a stable sort of every row, 13x slower
-    for 17 of 312 (docs/performance.md, "top_k")."""
-    # One barrier per output: a barrier over the pair crashed XLA 0.10.2's partitioner on 4 devices.
+    """``jax.lax.top_k`` with each output behind an optimization barrier. XLA on CPU runs a
+    top_k as its TopK call only where the users take leading slices of both outputs; folded
+    into other slices (the (k+1)-th value apart, say) it becomes a stable sort of every row,
+    13x slower for 17 of 312 (docs/performance.md, "top_k")."""
+    # Per output: one barrier over the pair crashed XLA 0.10.2 compiling for 4 devices.
     return tuple(jax.lax.optimization_barrier(out) for out in jax.lax.top_k(values, k))
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 
 import jax
-from jax._src.core import trace_state_clean   # the test jax's own check makes (not exported)
+from jax._src.core import trace_state_clean   # jax's own test for "outside any trace" (not exported)
 
 # An empty list of YNNPACK fusion types: none (the option exists on every jax the package
 # allows, 0.9.2 to 0.12).

@@ -59,4 +59,4 @@ def _sharded_program(program: Callable, devices: tuple, has_target: bool, option
     specs = (whole, rows, rows if has_target else None) + (whole,) * 5
     # check_vma off: the solver's loops start from constants that are not per-shard typed.
     return jit(jax.shard_map(functools.partial(program, options=options), mesh=mesh,
-                                 in_specs=specs, out_specs=rows, check_vma=False))
+                             in_specs=specs, out_specs=rows, check_vma=False))
