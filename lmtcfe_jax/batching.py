@@ -6,6 +6,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+# The fewest rows a per-row computation is run on (padded with copies of the last row):
+# XLA on CPU compiles a program of a few rows into other code (vectorised along other
+# axes, multiply-adds fused otherwise, a one-row matrix product) whose last bits differ, and
+# a state's result must not depend on how many states are explained with it. Twice the
+# widest x86 vector of float32 (16); 32 rows sufficed on the three jax versions and both
+# applications (docs/performance.md, "Batch independence").
+MIN_ROWS = 32
+
 
 def pad_rows(a, pad: int):
     """``a`` with its last row repeated ``pad`` times (padding rows are copies of a real

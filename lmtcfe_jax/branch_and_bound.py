@@ -10,12 +10,13 @@ import jax
 import jax.numpy as jnp
 
 from lmtcfe_jax.batching import map_selected_chunks
+from lmtcfe_jax.compilation import sum_in_order
 from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
-                                       solve_band, solve_change, sum_in_order)
+                                       solve_band, solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, feasible_box_offsets, leaf_problem,
-                                lower_bounds, objective, refined_lower_bound)
+                                lower_bounds, matvec, objective, refined_lower_bound)
 from lmtcfe_jax.solve import output_bounds_met, solve_leaf
 
 FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most this
@@ -202,7 +203,7 @@ def usable_points(sub: LeafProblem, x_new, x, wts, options: ExplainOptions, cons
     """Solver points x_new (..., m) of the states x (..., m) that meet the output bounds, the
     feasibility projection and the mode's requirement (contrast: a feature changes; change:
     the asked change of the output, to 1e-5 output scales): (...) bool."""
-    e = sub.e0 + jnp.einsum("...nm,...m->...n", sub.coef, x_new - sub.x)
+    e = sub.e0 + matvec(sub.coef, x_new - sub.x)
     met = output_bounds_met
     for _ in range(x_new.ndim - 1):
         met = jax.vmap(met, (0, None, 0))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 from jax._src.core import trace_state_clean   # jax's own test for "outside any trace" (not exported)
 
 # An empty list of YNNPACK fusion types: none (the option exists on every jax the package
@@ -36,3 +37,18 @@ def jit(fun=None, **kwargs):
         return (own_program if trace_state_clean() else traced)(*args, **kw)
 
     return call
+
+
+def ordered_sum(a: jax.Array, axis: int = -1) -> jax.Array:
+    """The sum over a small axis as a chain of adds, first to last. XLA on CPU splits a
+    reduction (or a dot) into partial sums as the array's shape suggests, so the bits of
+    one state's sum would depend on how many states share the array."""
+    return sum_in_order(jnp.moveaxis(a, axis, 0))
+
+
+def sum_in_order(terms):
+    """The sum of ``terms`` in order (0.0 for none)."""
+    total = 0.0
+    for t in terms:
+        total = total + t
+    return total

@@ -9,10 +9,11 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from lmtcfe_jax.batching import MIN_ROWS, pad_rows
 from lmtcfe_jax.branch_and_bound import leaf_solver, requirement_problem, tightened, usable_points
 from lmtcfe_jax.minimal_change import change_margin
 from lmtcfe_jax.options import ExplainOptions
-from lmtcfe_jax.problem import leaf_problem, objective_of_error
+from lmtcfe_jax.problem import leaf_problem, matvec, objective_of_error
 from lmtcfe_jax.solve import leaf_curvature, solve_leaf
 
 TARGET_CHUNK = 32   # states per chunk of the target rounds
@@ -69,7 +70,6 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
     per_slot = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), aim, options), (None, 0, None, None, None))
     sub = tightened(jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, jnp.maximum(leaf, 0), x, r, cons),
                      feasibility)
-    jacobian = jax.vmap(jax.jacfwd(lambda z: call_black_box(black_box, z[None], n)[0]))
     band = 0.9 * target_tolerance * output_scale   # a margin for the linearisation's error
     lo_in = jnp.where(cons.immutable, x, cons.input_lower)[:, None, :]
     hi_in = jnp.where(cons.immutable, x, cons.input_upper)[:, None, :]
@@ -84,9 +84,9 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
 
     def linearised(sub, x_cf, y_bb, valid):  # the slots' problems with the black box's linearisation
         slots = x_cf.shape[1]
-        slope = jacobian(jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(S * slots, m))
+        slope = black_box_jacobian(black_box, jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(S * slots, m), n)
         slope = slope.reshape(S, slots, n, m)
-        e0 = y_bb - r[:, None, :] - jnp.einsum("sknm,skm->skn", slope, x_cf - x[:, None, :])
+        e0 = y_bb - r[:, None, :] - matvec(slope, x_cf - x[:, None, :])
         curvature = leaf_curvature(slope.reshape(S * slots, n, m), wts.output).reshape(S, slots)
         return sub._replace(coef=slope, e0=e0), curvature
 
@@ -166,7 +166,22 @@ def black_box_at(black_box, x_cf, use, x, n):
     return call_black_box(black_box, safe, n).reshape(B, k, n)
 
 
+def black_box_jacobian(black_box, x, n):
+    """The black box's Jacobian at each row of x (B, m), forward mode over the whole batch
+    (the black box maps each row on its own): (B, n, m)."""
+    B, m = x.shape
+    padded = pad_rows(x, -B % MIN_ROWS)
+    directions = jnp.broadcast_to(jnp.eye(m, dtype=x.dtype)[:, None, :], (m,) + padded.shape)
+    along = lambda d: jax.jvp(lambda z: call_black_box(black_box, z, n), (padded,), (d,))[1]
+    return jax.vmap(along, out_axes=2)(directions)[:B]
+
+
 def call_black_box(black_box, x, n):
+    """The black box's outputs at the states x (B, m), called on a multiple of
+    :data:`lmtcfe_jax.batching.MIN_ROWS` rows (a network's bits for one row can depend on
+    how many rows it is called with): (B, n) float32."""
+    B = x.shape[0]
+    x = pad_rows(x, -B % MIN_ROWS)
     y = black_box(x)
     if not hasattr(y, "shape") or isinstance(y, (tuple, list)):   # jnp.asarray would stack a tuple silently
         raise TypeError(f"expected black_box to return one array of shape (..., {n}) (the {n} outputs last), "
@@ -177,4 +192,4 @@ def call_black_box(black_box, x, n):
     if y.shape != (x.shape[0], n):
         raise ValueError(f"expected black_box to map ({x.shape[0]}, {x.shape[1]}) states to "
                          f"({x.shape[0]}, {n}) outputs, got {y.shape}")
-    return y
+    return y[:B]

@@ -21,7 +21,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import map_chunks, map_selected_chunks
+from lmtcfe_jax.batching import MIN_ROWS, map_chunks, map_selected_chunks, pad_rows
 from lmtcfe_jax.branch_and_bound import branch_and_bound
 from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.correction import TARGET_CHUNK, black_box_at, call_black_box, correct, requirement_miss
@@ -231,10 +231,23 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
 
 
 @jit(static_argnames="options")
-def _explain(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
-             options: ExplainOptions) -> Explanation:
-    """The pipeline over one device's batch: reference outputs, branch and bound per chunk
-    of states, the black box's verification and correction, then the Explanation."""
+def _explain(tree, states, target, *problem, options: ExplainOptions) -> Explanation:
+    """:func:`_pipeline` over one device's batch, padded to at least
+    :data:`lmtcfe_jax.batching.MIN_ROWS` states (a state's bits must not depend on how many
+    are explained with it)."""
+    B = states.shape[0]
+    pad = max(0, MIN_ROWS - B)
+    if not pad:
+        return _pipeline(tree, states, target, *problem, options=options)
+    result = _pipeline(tree, pad_rows(states, pad), None if target is None else pad_rows(target, pad), *problem,
+                       options=options)
+    return jax.tree_util.tree_map(lambda a: a[:B], result)
+
+
+def _pipeline(tree, states, target, cons, feature_scale, output_scale, quadratic, sparsity, *,
+              options: ExplainOptions) -> Explanation:
+    """The pipeline over a batch: reference outputs, branch and bound per chunk of states,
+    the black box's verification and correction, then the Explanation."""
     wts = Weights.of_scales(feature_scale, output_scale, quadratic, sparsity)
     if options.support == "data":
         tree = within_support(tree, options.support_margin * feature_scale, options.min_support)

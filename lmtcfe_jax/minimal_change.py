@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.compilation import ordered_sum, sum_in_order
 from lmtcfe_jax.problem import LeafProblem, Weights
 
 MAX_SUBSET_DIM = 10   # with L0: 2^m supports enumerated per leaf problem
@@ -48,7 +49,7 @@ def interval_move(d_lower, d_upper, coef, e0, lo, hi, wts: Weights, sparse: bool
         moves, met = _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, wts.feature, allowed)
         d = jnp.stack(moves)
         changed = forced | (jnp.abs(d) > wts.change_tol)
-        cost = jnp.sum(wts.feature * jnp.abs(d)) + wts.sparsity * jnp.sum(changed)
+        cost = ordered_sum(wts.feature * jnp.abs(d)) + wts.sparsity * jnp.sum(changed)
         return d, jnp.where(met, cost, jnp.inf)
 
     m = d_lower.shape[0]
@@ -95,14 +96,6 @@ def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=
         used = jnp.clip(shortfall - before, 0.0, cap[j])
         moves.append(d0[j] + jnp.sign(c[j]) * jnp.where(slope[j] > 0, used / safe_slope[j], 0.0))
     return moves, (sum_in_order(cap) >= shortfall) & (lo <= hi)
-
-
-def sum_in_order(terms):
-    """The sum of ``terms`` in order (0.0 for none)."""
-    total = 0.0
-    for t in terms:
-        total = total + t
-    return total
 
 
 def change_requirement(change_up, change_down):

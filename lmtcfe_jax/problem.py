@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from lmtcfe_jax.compilation import ordered_sum
 from lmtcfe_jax.tree import FlatTree
 
 CHANGE_TOLERANCE = 1e-6  # in feature scales
@@ -136,7 +137,7 @@ def leaf_problem(tree: FlatTree, leaf: jax.Array, x: jax.Array, r: jax.Array,
     """The problem of state ``x`` (m,) with reference ``r`` (n,) in leaf ``leaf`` ()."""
     lower, upper, feasible = feasible_box(tree, leaf, x, cons)
     coef = tree.coef[leaf]                                          # (n, m)
-    e0 = jnp.sum(coef * x, axis=-1) + tree.intercept[leaf] - r      # (n,)
+    e0 = ordered_sum(coef * x) + tree.intercept[leaf] - r           # (n,)
     return LeafProblem(x=x, lower=lower, upper=upper, coef=coef, e0=e0,
                        e_lower=cons.output_lower - r, e_upper=cons.output_upper - r,
                        feasible=feasible)
@@ -151,15 +152,15 @@ def objective(p: LeafProblem, x_new: jax.Array, wts: Weights) -> jax.Array:
 def matvec(a: jax.Array, v: jax.Array) -> jax.Array:
     """a @ v for a small matrix (..., n, m) and vector (..., m), as elementwise multiply and
     sum (XLA on CPU runs tiny batched dots far slower than the fused arithmetic)."""
-    return jnp.sum(a * v[..., None, :], axis=-1)
+    return ordered_sum(a * v[..., None, :])
 
 
 def objective_of_error(dx: jax.Array, e: jax.Array, wts: Weights) -> jax.Array:
     """J of a move ``dx`` (..., m) whose output misses the reference by ``e`` (..., n),
     whichever model gives the output: (...)."""
     changed = jnp.abs(dx) > wts.change_tol
-    return (jnp.sum(wts.feature * jnp.abs(dx), axis=-1)
-            + wts.quadratic * jnp.sum(wts.output * e * e, axis=-1)
+    return (ordered_sum(wts.feature * jnp.abs(dx))
+            + wts.quadratic * ordered_sum(wts.output * e * e)
             + wts.sparsity * jnp.sum(changed, axis=-1))
 
 

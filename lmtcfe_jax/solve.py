@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.compilation import ordered_sum
 from lmtcfe_jax.problem import LeafProblem, Weights, matvec, objective, single_output_move
 
 
@@ -197,16 +198,18 @@ def _prox(z, step, wts: Weights, sparsity, d_lower, d_upper):
 def leaf_curvature(coef: jax.Array, output_weight: jax.Array, iterations: int = 30) -> jax.Array:
     """Largest eigenvalue of C^T diag(v) C per leaf, by power iteration on the n x n form
     diag(v)^1/2 C C^T diag(v)^1/2, scaled up 5% so 1/L steps stay safe. coef: (L, n, m)."""
+    # Elementwise products and sums, not einsum: a dot's summation order depends on the
+    # batch's size (a state's result must not).
     a = coef * jnp.sqrt(output_weight)[None, :, None]
-    gram = jnp.einsum("lim,ljm->lij", a, a)                        # (L, n, n)
+    gram = ordered_sum(a[:, :, None, :] * a[:, None, :, :])        # (L, n, n)
     vec = jnp.ones(gram.shape[:2], gram.dtype)
 
     def power(_, vec):
-        vec = jnp.einsum("lij,lj->li", gram, vec)
-        return vec / (jnp.linalg.norm(vec, axis=-1, keepdims=True) + 1e-30)
+        vec = matvec(gram, vec)
+        return vec / (jnp.sqrt(ordered_sum(vec * vec))[..., None] + 1e-30)
 
     vec = jax.lax.fori_loop(0, iterations, power, vec)
-    rayleigh = jnp.einsum("li,lij,lj->l", vec, gram, vec)
+    rayleigh = ordered_sum(vec * matvec(gram, vec))
     frobenius = jnp.sqrt(jnp.sum(gram * gram, axis=(1, 2)))
     return jnp.minimum(1.05 * rayleigh + 1e-12, frobenius + 1e-12)
 
@@ -252,14 +255,14 @@ def proximal_gradient(p: LeafProblem, wts: Weights, curvature: jax.Array, x_star
             t_new = (1 + jnp.sqrt(1 + 4 * t * t)) / 2
             momentum = jnp.where(accelerate, (t - 1) / t_new, 0.0)
             # Adaptive restart (O'Donoghue & Candes) when the step goes uphill.
-            restart = jnp.sum((y - d_new) * (d_new - d)) > 0
+            restart = ordered_sum((y - d_new) * (d_new - d)) > 0
             momentum = jnp.where(restart, 0.0, momentum)
             t_new = jnp.where(restart, 1.0, t_new)
             return d_new, d_new + momentum * (d_new - d), t_new
 
         d, _, _ = jax.lax.fori_loop(0, per_round, body, (d, d, jnp.ones((), d.dtype)))
         if output_bounded:
-            e = p.e0 + p.coef @ d
+            e = p.e0 + matvec(p.coef, d)
             mu_hi = jnp.maximum(0.0, mu_hi + rho * (e - p.e_upper))
             mu_lo = jnp.maximum(0.0, mu_lo + rho * (p.e_lower - e))
         return (d, mu_lo, mu_hi), None
@@ -295,7 +298,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
     w = wts.feature
     d_lower, d_upper = p.lower - p.x, p.upper - p.x
     weighted = p.coef * wts.output[:, None]                              # V C: (n, m)
-    hessian = 2 * wts.quadratic * jnp.sum(p.coef[:, :, None] * weighted[:, None, :], axis=0)
+    hessian = 2 * wts.quadratic * ordered_sum(p.coef[:, :, None] * weighted[:, None, :], axis=0)
     grad0 = 2 * wts.quadratic * matvec(weighted.T, p.e0)                # grad of f at d = 0
     e_tol = 1e-6 / jnp.sqrt(wts.output)
     finite_lo, finite_hi = jnp.isfinite(p.e_lower), jnp.isfinite(p.e_upper)
@@ -343,7 +346,7 @@ def active_set(p: LeafProblem, wts: Weights, x_start: jax.Array, output_bounded:
         system = jnp.concatenate([top, bottom], axis=0)
         factors = jax.scipy.linalg.lu_factor(system + jnp.diag(jnp.concatenate([ridge, jnp.zeros(n)])))
         solution = jax.scipy.linalg.lu_solve(factors, rhs)
-        solution = solution + jax.scipy.linalg.lu_solve(factors, rhs - system @ solution)
+        solution = solution + jax.scipy.linalg.lu_solve(factors, rhs - matvec(system, solution))
         return solution[:m], solution[m:]
 
     def body(_, state):
@@ -428,7 +431,7 @@ def _cholesky(a: jax.Array) -> jax.Array:
         v = a[:, j]
         if columns:
             done = jnp.stack(columns, axis=1)                           # (m, j)
-            v = v - jnp.sum(done * done[j], axis=1)
+            v = v - ordered_sum(done * done[j], axis=1)
         columns.append(jnp.where(rows >= j, v / jnp.sqrt(jnp.maximum(v[j], 1e-30)), 0.0))
     return jnp.stack(columns, axis=1)
 
@@ -440,11 +443,11 @@ def _cholesky_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
     m = b.shape[0]
     y = []
     for j in range(m):  # forward: L y = b
-        rest = b[j] - jnp.sum(factor[j, :j] * jnp.stack(y)) if y else b[j]
+        rest = b[j] - ordered_sum(factor[j, :j] * jnp.stack(y)) if y else b[j]
         y.append(rest / factor[j, j])
     x = [None] * m
     for j in reversed(range(m)):  # backward: L^T x = y
-        rest = y[j] - jnp.sum(factor[j + 1:, j] * jnp.stack(x[j + 1:])) if j + 1 < m else y[j]
+        rest = y[j] - ordered_sum(factor[j + 1:, j] * jnp.stack(x[j + 1:])) if j + 1 < m else y[j]
         x[j] = rest / factor[j, j]
     return jnp.stack(x)
 
@@ -462,9 +465,9 @@ def _project_onto_bounds(p: LeafProblem, x_new: jax.Array, cycles: int) -> jax.A
 
     def slab(z, i):
         c = p.coef[i]
-        value = p.e0[i] + c @ (z - p.x)
+        value = p.e0[i] + ordered_sum(c * (z - p.x))
         target = jnp.clip(value, p.e_lower[i], p.e_upper[i])
-        return z + (target - value) * c / (c @ c + 1e-30)
+        return z + (target - value) * c / (ordered_sum(c * c) + 1e-30)
 
     def cycle(_, state):
         z, increments = state  # increments: (n + 1, m), the last for the box
@@ -535,7 +538,7 @@ def solve_leaf(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverO
 
 def _penalised(p: LeafProblem, wts: Weights, x_new: jax.Array) -> jax.Array:
     """J, or +inf where output bounds are violated beyond tolerance."""
-    e = p.e0 + p.coef @ (x_new - p.x)
+    e = p.e0 + matvec(p.coef, x_new - p.x)
     return jnp.where(output_bounds_met(p, wts, e), objective(p, x_new, wts), jnp.inf)
 
 

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.compilation import ordered_sum
 from lmtcfe_jax.files import atomic_open, read_arrays
 
 FORMAT_VERSION = 2  # 2: per-leaf data support (support_lower, support_upper, support_count)
@@ -149,7 +150,7 @@ class FlatTree:
         """Output of the given leaves' linear models. x: (..., m), leaf: (...) -> (..., n)."""
         x = jnp.asarray(x, jnp.float32)
         coef = self.coef[leaf]
-        return jnp.sum(coef * x[..., None, :], axis=-1) + self.intercept[leaf]
+        return ordered_sum(coef * x[..., None, :]) + self.intercept[leaf]
 
     def predict(self, x: jax.Array) -> jax.Array:
         """Tree output. x: (B, m) -> (B, n)."""

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.batching import MIN_ROWS
 from lmtcfe_jax.minimal_change import MAX_SUBSET_DIM
 from lmtcfe_jax.options import (MODES, ORDERINGS, SUPPORTS, UNLOOPED_STATES, ExplainOptions, auto_leaf_chunk,
                                 auto_state_chunk)
@@ -124,11 +125,11 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         mode=mode, black_box=black_box, output_bounded=output_bounds is not None, sparse=sparsity > 0,
         feasibility=feasibility, num_explanations=int(num_explanations), num_candidates=num_candidates,
         ordering=ordering, target_tolerance=float(target_tolerance), correction_rounds=correction_rounds,
-        target_rounds=target_rounds, state_chunk=max(1, min(int(state_chunk), B)), leaf_chunk=int(leaf_chunk),
+        target_rounds=target_rounds, state_chunk=min(int(state_chunk), max(B, MIN_ROWS)), leaf_chunk=int(leaf_chunk),
         solver=solver, target_band=bool(target_band), support=support, support_margin=float(support_margin),
         min_support=int(min_support))
     if auto_chunk and num_candidates == L and options.uses_exact_bounds(n, m):
-        options = dataclasses.replace(options, state_chunk=min(B, UNLOOPED_STATES))
+        options = dataclasses.replace(options, state_chunk=min(max(B, MIN_ROWS), UNLOOPED_STATES))
     quadratic = np.float32(-alpha if mode == "contrast" else 0.0 if (mode == "change" or target_band) else beta)
     _check_term_sizes(tree, constraints, f_scale, o_scale, quadratic, mode)
     return (tree, states, target, constraints, f_scale, o_scale, quadratic, np.float32(sparsity)), options
