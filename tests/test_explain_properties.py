@@ -254,8 +254,7 @@ def test_a_states_result_does_not_depend_on_the_batch(mode, seed, row):
     """A state's explanation is a function of the state, its target and the options: the
     same bits in a batch in either order (the same program: a chunk's rows are solved
     independently, padding and filler rows never write into real rows), and alone (a
-    one-row program: XLA may vectorise its float32 sums differently, so within 1e-6
-    there; leaves and statuses exact)."""
+    lone state is explained in a program of MIN_ROWS rows, with sums in a fixed order)."""
     lm = explain_or_skip()
     tree = _tree()
     lo, hi = _box()
@@ -275,11 +274,7 @@ def test_a_states_result_does_not_depend_on_the_batch(mode, seed, row):
         if v is None:
             continue
         np.testing.assert_array_equal(v, reversed_[k][order], err_msg=f"{mode}: {k} changes with the order")
-        if v.dtype.kind == "f":
-            np.testing.assert_allclose(v[row:row + 1], alone[k], rtol=1e-6, atol=1e-6, equal_nan=True,
-                                       err_msg=f"{mode}: {k} alone")
-        else:
-            np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} alone")
+        np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} alone")
 
 
 def test_a_docking_states_result_does_not_depend_on_its_place_in_the_batch():
@@ -309,3 +304,23 @@ def test_a_docking_states_result_does_not_depend_on_its_place_in_the_batch():
                                        err_msg=f"{k} changes with the order")
         else:
             np.testing.assert_array_equal(v, reversed_[k][order], err_msg=f"{k} changes with the order")
+
+
+@pytest.mark.parametrize("mode", ["change", "target"])
+def test_a_docking_state_alone_equals_its_row_with_the_shipped_policy(mode):
+    """The docking job's settings with the shipped policy as black box (correction and
+    target rounds): a state explained alone gives its row's bits in a batch of 72. The
+    network alone is not row-independent (a one-row product gives other last bits, as does
+    a tanh in a vectorised loop's tail); explain calls it on whole blocks of MIN_ROWS rows."""
+    lm = explain_or_skip()
+    from lmtcfe_jax.apps.docking import DOCKING_DEFAULTS, prepare_docking
+    job = prepare_docking({**DOCKING_DEFAULTS, "states": 72, "mode": mode})
+    kw = dict(job.explain_kwargs)
+    target = kw.pop("target", None)
+    batch = _as_np(lm.explain(job.tree, job.states, target=target, **kw))
+    for row in (0, 31, 71):
+        alone = _as_np(lm.explain(job.tree, job.states[row:row + 1],
+                                  target=None if target is None else target[row:row + 1], **kw))
+        for k, v in batch.items():
+            if v is not None:
+                np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} of row {row} alone")
