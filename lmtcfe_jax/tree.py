@@ -149,8 +149,11 @@ class FlatTree:
     def predict_leaf(self, x: jax.Array, leaf: jax.Array) -> jax.Array:
         """Output of the given leaves' linear models. x: (..., m), leaf: (...) -> (..., n)."""
         x = jnp.asarray(x, jnp.float32)
-        coef = self.coef[leaf]
-        return ordered_sum(coef * x[..., None, :]) + self.intercept[leaf]
+        # The products apart (a barrier): fused into the sum, XLA contracts them into
+        # multiply-adds as each program's fusions fall, and the same x and leaf would give
+        # other last bits in another batch.
+        terms = jax.lax.optimization_barrier(self.coef[leaf] * x[..., None, :])
+        return ordered_sum(terms) + self.intercept[leaf]
 
     def predict(self, x: jax.Array) -> jax.Array:
         """Tree output. x: (B, m) -> (B, n)."""
