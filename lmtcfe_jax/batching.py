@@ -21,6 +21,25 @@ def pad_rows(a, pad: int):
     return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0) if pad else a
 
 
+# XLA on CPU (jax 0.12.1, AVX-512) runs a vmapped leaf solver's loop body over groups of
+# 4 lanes and leaves the last 1-4 lanes to an epilogue whose multiply-adds are fused
+# otherwise, so those lanes get other last bits. Where a lane's place depends on the batch
+# (the branch and bound deals leaves to slots), the lanes are padded past the epilogue.
+EPILOGUE_LANES = 4
+
+
+def clear_of_epilogue(fn, batched):
+    """``fn`` over lanes, run with the arguments whose ``batched`` flag is set padded along
+    their leading axis (copies of the last lane) so that every real lane sits before the
+    last EPILOGUE_LANES; the outputs cut back to the lanes."""
+    def run(*args):
+        lanes = next(jax.tree_util.tree_leaves(a)[0].shape[0] for a, b in zip(args, batched) if b)
+        pad = -lanes % EPILOGUE_LANES + EPILOGUE_LANES
+        padded = [jax.tree_util.tree_map(lambda a: pad_rows(a, pad), a) if b else a for a, b in zip(args, batched)]
+        return jax.tree_util.tree_map(lambda a: a[:lanes], fn(*padded))
+    return run
+
+
 def map_chunks(fn, args, chunk: int):
     """fn over the leading axis of ``args`` in chunks of ``chunk`` rows (padded),
     sequentially; the outputs cut back to the batch."""

@@ -279,12 +279,11 @@ def test_a_states_result_does_not_depend_on_the_batch(mode, seed, row):
 
 def test_a_docking_states_result_does_not_depend_on_its_place_in_the_batch():
     """On the shipped docking tree (m = 8, n = 5) the same 1,000 states in reverse order
-    give the same leaves and statuses, and x_cf and J within float32 rounding. The bits
-    are a property of XLA's code: on FMA CPUs it fuses multiply-adds differently in a
-    block's last vector of lanes. With the active set's KKT solves written as chains of
-    multiply-subtracts, 3 of these states changed bits with the order (jax 0.9.2); as
-    per-entry reductions none do on jax 0.9.2, and 7 of 8,000 coordinates (within
-    2e-7 relative) on jax 0.12.1 (docs/performance.md, "Batch independence")."""
+    give the same bits. The branch and bound deals a state's leaves to solver lanes as the
+    other states' open leaves fall, so this holds only because every lane is solved alike:
+    on jax 0.12.1 with AVX-512, XLA left a solve batch's last 1-4 lanes to a loop epilogue
+    with other multiply-adds (7 of 8,000 coordinates changed), until the solver's lanes were
+    padded past it (batching.clear_of_epilogue)."""
     lm = explain_or_skip()
     from lmtcfe_jax import policies
     tree, _ = policies.load_surrogate("docking")
@@ -297,12 +296,7 @@ def test_a_docking_states_result_does_not_depend_on_its_place_in_the_batch():
     batch = _as_np(lm.explain(tree, states, mode="target", target=target))
     reversed_ = _as_np(lm.explain(tree, states[order], mode="target", target=target[order]))
     for k, v in batch.items():
-        if v is None:
-            continue
-        if v.dtype.kind == "f":
-            np.testing.assert_allclose(v, reversed_[k][order], rtol=1e-5, atol=1e-6, equal_nan=True,
-                                       err_msg=f"{k} changes with the order")
-        else:
+        if v is not None:
             np.testing.assert_array_equal(v, reversed_[k][order], err_msg=f"{k} changes with the order")
 
 
