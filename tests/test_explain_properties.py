@@ -318,3 +318,28 @@ def test_a_docking_state_alone_equals_its_row_with_the_shipped_policy(mode):
         for k, v in batch.items():
             if v is not None:
                 np.testing.assert_array_equal(v[row:row + 1], alone[k], err_msg=f"{mode}: {k} of row {row} alone")
+
+
+def test_issue_18s_pendulum_state_keeps_its_explanation_after_unmeetable_targets():
+    """Issue 18's case: a pendulum state (xy view) with target 0 N·m and the shipped policy
+    (correction and target rounds) once got itself back (nothing changed, status OK,
+    target met) when it came after 40 states whose 10 N·m target cannot be met: it sat as
+    filler in their target rounds' chunk. Now it gets the bits it gets alone."""
+    lm = explain_or_skip()
+    from lmtcfe_jax import policies
+    tree, _ = policies.load_surrogate("pendulum", "xy")
+    x = np.array([[-0.7024719, 0.94525766, 5.54807]], np.float32)
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(-np.pi, np.pi, 40)
+    speed = rng.uniform(np.asarray(tree.data_lower)[2], np.asarray(tree.data_upper)[2], 40)
+    states = np.concatenate([np.stack([np.cos(theta), np.sin(theta), speed], 1).astype(np.float32), x])
+    target = np.concatenate([np.full((40, 1), 10.0, np.float32), np.zeros((1, 1), np.float32)])
+    kw = dict(mode="target", black_box=policies.load("pendulum"), correction_rounds=2, target_rounds=2)
+    alone, after = lm.explain(tree, x, target=target[40:], **kw), lm.explain(tree, states, target=target, **kw)
+    fields = ("x_cf", "y_cf_tree", "y_cf_black_box", "leaf", "objective", "objective_black_box", "valid", "status",
+              "changed", "target_met")
+    alone, after = ({k: np.asarray(getattr(e, k)) for k in fields} for e in (alone, after))
+    assert alone["status"][0] == lm.Status.OK and alone["changed"][0].any() and alone["target_met"][0, 0]
+    assert not after["target_met"][:40].any()
+    for k in fields:
+        np.testing.assert_array_equal(after[k][40:], alone[k], err_msg=f"{k} changes after the other states")

@@ -296,5 +296,4 @@ def test_target_rounds_leave_the_other_states_of_their_chunk_alone():
     alone = explain(tree, states[40:], target=target[40:], **kwargs)
     after = explain(tree, states, target=target, **kwargs)
     for name in ("x_cf", "leaf", "status", "target_met"):
-        np.testing.assert_allclose(np.asarray(getattr(after, name))[40:], np.asarray(getattr(alone, name)),
-                                   rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(getattr(after, name))[40:], np.asarray(getattr(alone, name)))
