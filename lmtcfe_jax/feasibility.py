@@ -20,6 +20,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+# A reported counterfactual on the unit circle: |x² + y² − 1| at or below this (a looser
+# check than the solver's, which keeps its points within 1e-4).
+FEASIBLE_TOLERANCE = 1e-3
+
 
 @dataclasses.dataclass(frozen=True)
 class UnitCircle:

@@ -22,8 +22,8 @@ import numpy as np
 from lmtcfe_jax.apps import settings as s
 from lmtcfe_jax.apps.settings import ConfigError, Job
 from lmtcfe_jax.explain import Explanation
+from lmtcfe_jax.feasibility import FEASIBLE_TOLERANCE
 
-FEASIBLE_TOLERANCE = 1e-3   # |x² + y² − 1| at or below this counts as on the circle
 MAX_TORQUE = 2.0
 
 PENDULUM_DEFAULTS = {

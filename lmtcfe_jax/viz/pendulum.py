@@ -19,13 +19,13 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
 from lmtcfe_jax.explain import Explanation, Status
+from lmtcfe_jax.feasibility import FEASIBLE_TOLERANCE
 
 STATE_COLOUR = "#d62728"
 CF_COLOUR = "black"
 ARC_SPAN_DEG = 180.0          # arc of a torque of max_torque
 STATE_ARC_RADIUS = 0.30
 CF_ARC_RADIUS = 0.45
-FEASIBLE_TOLERANCE = 1e-3
 
 
 def to_cos_sin(view, x) -> np.ndarray:
