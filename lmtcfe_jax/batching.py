@@ -28,15 +28,18 @@ def pad_rows(a, pad: int):
 EPILOGUE_LANES = 4
 
 
-def clear_of_epilogue(fn, batched):
-    """``fn`` over lanes, run with the arguments whose ``batched`` flag is set padded along
-    their leading axis (copies of the last lane) so that every real lane sits before the
-    last EPILOGUE_LANES; the outputs cut back to the lanes."""
+def vmap_clear_of_epilogue(fn, in_axes):
+    """``jax.vmap(fn, in_axes)`` (each argument mapped along axis 0, or None), run with the
+    mapped arguments padded (copies of the last lane) so that every real lane sits before
+    the last EPILOGUE_LANES; the outputs cut back to the lanes."""
+    mapped = jax.vmap(fn, in_axes)
+
     def run(*args):
-        lanes = next(jax.tree_util.tree_leaves(a)[0].shape[0] for a, b in zip(args, batched) if b)
+        lanes = next(jax.tree_util.tree_leaves(a)[0].shape[0] for a, axis in zip(args, in_axes) if axis == 0)
         pad = -lanes % EPILOGUE_LANES + EPILOGUE_LANES
-        padded = [jax.tree_util.tree_map(lambda a: pad_rows(a, pad), a) if b else a for a, b in zip(args, batched)]
-        return jax.tree_util.tree_map(lambda a: a[:lanes], fn(*padded))
+        padded = [a if axis is None else jax.tree_util.tree_map(lambda b: pad_rows(b, pad), a)
+                  for a, axis in zip(args, in_axes)]
+        return jax.tree_util.tree_map(lambda a: a[:lanes], mapped(*padded))
     return run
 
 

@@ -9,7 +9,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import clear_of_epilogue, map_selected_chunks
+from lmtcfe_jax.batching import map_selected_chunks, vmap_clear_of_epilogue
 from lmtcfe_jax.compilation import sum_in_order
 from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
                                        solve_band, solve_change)
@@ -65,7 +65,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     S, m = x.shape
     k = num_explanations
     problem = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), cons, options), (None, 0, 0, 0, None))
-    solve = clear_of_epilogue(jax.vmap(leaf_solver(options, cons), (0, None, 0)), (True, False, True))
+    solve = vmap_clear_of_epilogue(leaf_solver(options, cons), (0, None, 0))
     objectives = jax.vmap(objective, (0, 0, None))
     if options.distance_only and options.uses_exact_bounds(r.shape[1], m) and num_candidates == tree.num_leaves:
         cand, bound = nearest_leaf_optima(tree, x, r, k, cons, wts, options)
@@ -144,7 +144,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     # Each step solves open leaves whose bound is refined (to begin with, each state's
     # leaf_chunk lowest bounds: those are solved first whatever their refined bound), then
     # refines up to REFINE_SLOTS times the solve slots of the open leaves not yet refined.
-    refine_bound = clear_of_epilogue(jax.vmap(refined_lower_bound, (0, None, None)), (True, False, False))
+    refine_bound = vmap_clear_of_epilogue(refined_lower_bound, (0, None, None))
     refine_depth = min(K, REFINE_SLOTS * depth)
 
     def refine_step(remaining, unrefined, best_j, waiting):

@@ -9,7 +9,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import MIN_ROWS, clear_of_epilogue, pad_rows
+from lmtcfe_jax.batching import MIN_ROWS, pad_rows, vmap_clear_of_epilogue
 from lmtcfe_jax.branch_and_bound import leaf_solver, requirement_problem, tightened, usable_points
 from lmtcfe_jax.minimal_change import change_margin
 from lmtcfe_jax.options import ExplainOptions
@@ -97,7 +97,7 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
         solve_one = leaf_solver(options, aim) if options.distance_only else functools.partial(
             solve_leaf, opts=solver, contrast=contrast, output_bounded=bounded, sparse=sparse, feasibility=feasibility)
         lanes = lambda a: a.reshape((-1,) + a.shape[2:])
-        solve = clear_of_epilogue(jax.vmap(solve_one, (0, None, 0)), (True, False, True))
+        solve = vmap_clear_of_epilogue(solve_one, (0, None, 0))
         x_new = solve(jax.tree_util.tree_map(lanes, problem), wts, lanes(curvature)).reshape(x_cf.shape)
         # A point short of an unreachable band still counts where it misses by less.
         usable = move & valid & usable_points(problem._replace(e_lower=sub.e_lower, e_upper=sub.e_upper), x_new,

@@ -283,7 +283,7 @@ def test_a_docking_states_result_does_not_depend_on_its_place_in_the_batch():
     other states' open leaves fall, so this holds only because every lane is solved alike:
     on jax 0.12.1 with AVX-512, XLA left a solve batch's last 1-4 lanes to a loop epilogue
     with other multiply-adds (7 of 8,000 coordinates changed), until the solver's lanes were
-    padded past it (batching.clear_of_epilogue)."""
+    padded past it (batching.vmap_clear_of_epilogue)."""
     lm = explain_or_skip()
     from lmtcfe_jax import policies
     tree, _ = policies.load_surrogate("docking")
