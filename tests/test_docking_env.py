@@ -80,6 +80,62 @@ def test_nearest_obstacle_distance_and_bearing_by_hand():
     assert obs[4] == pytest.approx(-np.pi / 2, abs=1e-3)
 
 
+def _plain_nearest_obstacle(eta):
+    """The hull-to-segments distance and nearest point of one pose, written plainly (every
+    hull corner and edge against every segment) and differentiated by JAX itself."""
+    c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
+    hull = eta[:2] + jnp.asarray(ENV.corners) @ jnp.array([[c, s], [-s, c]])
+    seg = jnp.asarray(ENV.segments)
+
+    def to_segment(p, a, b):
+        t = jnp.clip(jnp.sum((p - a) * (b - a), -1) / jnp.sum((b - a) ** 2, -1), 0.0, 1.0)
+        q = a + t[..., None] * (b - a)
+        return jnp.sqrt(jnp.sum((p - q) ** 2, -1)), q
+
+    def cross(o, a, b):
+        return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+    p0, p1 = hull[:, None], jnp.roll(hull, -1, 0)[:, None]
+    q0, q1 = seg[None, :, 0], seg[None, :, 1]
+    (d1, n1), (d2, n2) = to_segment(p0, q0, q1), to_segment(p1, q0, q1)
+    d3, _ = to_segment(q0, p0, p1)
+    d4, _ = to_segment(q1, p0, p1)
+    crossing = (cross(p0, p1, q0) * cross(p0, p1, q1) < 0) & (cross(q0, q1, p0) * cross(q0, q1, p1) < 0)
+    d = jnp.where(crossing[..., None], 0.0, jnp.stack([d1, d2, d3, d4], -1))
+    pts = jnp.stack([n1, n2, jnp.broadcast_to(q0, n1.shape), jnp.broadcast_to(q1, n1.shape)], -2)
+    w = (d <= jnp.min(d) + dk.TIE_TOLERANCE).astype(d.dtype)
+    return jnp.min(d), jnp.sum(w[..., None] * pts, (0, 1, 2)) / jnp.sum(w)
+
+
+def test_nearest_obstacle_and_its_derivatives_equal_the_plain_geometry():
+    # nearest_obstacle is batched and its JVP is hand-written (from the nearest candidates
+    # only); both must agree with the plain per-pose geometry and JAX's own derivatives.
+    rng = np.random.default_rng(3)
+    eta = np.stack([rng.uniform(-1, 41, 2000), rng.uniform(-1, 31, 2000), rng.uniform(-np.pi, np.pi, 2000)],
+                   -1).astype(np.float32)
+    d, point = jax.jit(ENV.nearest_obstacle)(eta)
+    d_ref, point_ref = jax.jit(jax.vmap(_plain_nearest_obstacle))(eta)
+    np.testing.assert_allclose(d, d_ref, atol=2e-5)
+    np.testing.assert_allclose(point, point_ref, atol=2e-5)
+    jac, jac_ref = (jax.jit(jax.vmap(jax.jacfwd(f)))(eta) for f in (ENV.nearest_obstacle, _plain_nearest_obstacle))
+    np.testing.assert_allclose(jac[0], jac_ref[0], atol=1e-3)
+    np.testing.assert_allclose(jac[1], jac_ref[1], atol=1e-3)
+    # the rule is linear in batched tangents, and reverse mode transposes it
+    along = lambda t: jax.jvp(ENV.nearest_obstacle, (jnp.asarray(eta),), (jnp.asarray(t, jnp.float32),))[1]
+    columns = [along(np.broadcast_to(np.eye(3)[k], eta.shape)) for k in range(3)]
+    tangent = rng.normal(size=eta.shape).astype(np.float32)
+    d_dot, point_dot = along(tangent)
+    np.testing.assert_allclose(d_dot, sum(c[0] * tangent[:, k] for k, c in enumerate(columns)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(point_dot, sum(c[1] * tangent[:, k, None] for k, c in enumerate(columns)),
+                               rtol=1e-5, atol=1e-5)
+    grad = jax.grad(lambda e: jnp.sum(ENV.nearest_obstacle(e)[0]))(jnp.asarray(eta))
+    np.testing.assert_allclose(grad, np.stack([c[0] for c in columns], -1), rtol=1e-5, atol=1e-6)
+    # one pose (3,) gives a scalar and a (2,) point
+    one_d, one_point = ENV.nearest_obstacle(eta[7])
+    assert one_d.shape == () and one_point.shape == (2,)
+    np.testing.assert_allclose(one_d, d[7], atol=1e-6)
+
+
 def test_collision_ends_the_episode():
     # the hull overlapping the pier
     s = ENV.step(_state(33.5, 19.5, 0.0, u=0.5), jnp.zeros(5))

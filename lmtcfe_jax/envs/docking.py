@@ -34,6 +34,7 @@ tolerances: position, heading, speed, yaw rate) earns ``success`` and ends the e
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -101,16 +102,67 @@ def obstacle_segments(harbour: dict[str, Any]) -> np.ndarray:
     return np.stack(segs).astype(np.float32)
 
 
-def _point_segment(p, a, b):
-    """Distance from points p (..., 2) to segments a-b (..., 2) and the nearest points."""
-    ab = b - a
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    q = a + t[..., None] * ab
-    return jnp.linalg.norm(p - q, axis=-1), q
+def _cross(ox, oy, ax, ay, bx, by):
+    return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
 
 
-def _cross(o, a, b):
-    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+def _to_segment(px, py, ax, ay, bx, by):
+    """Points p to segments a-b, componentwise (arrays or floats): (distance, nearest point
+    (x, y), its fraction t along a-b)."""
+    abx, aby = bx - ax, by - ay
+    t = jnp.clip(((px - ax) * abx + (py - ay) * aby) / jnp.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+    qx, qy = ax + t * abx, ay + t * aby
+    return jnp.sqrt((px - qx) ** 2 + (py - qy) ** 2), qx, qy, t
+
+
+def _nearest_obstacle_kinds(corners, segments, eta):
+    """The candidates of :func:`nearest_obstacle` for poses η (P, 3), in four kinds: hull
+    corner i to segment j, corner i+1 to segment j, segment j's start and its end to hull
+    edge i (corner i → i+1). Each kind is (d, hx, hy, ox, oy, t), arrays (P, 4, S): the
+    distance (0 where edge i crosses segment j), the hull-side and the obstacle-side point,
+    and for the corner kinds the fraction along segment j of the obstacle-side point (None
+    for the others).
+
+    Poses first and the kinds kept apart, never stacked: XLA on CPU fuses each kind into
+    its reductions over the trailing (edge, segment) axes, about 15x faster than arrays
+    (4, S, P) reduced over their leading axes. (One (P,) array per candidate is 4x faster
+    still, but its Jacobian program took minutes to compile.)"""
+    x, y, psi = eta[:, 0, None], eta[:, 1, None], eta[:, 2, None]
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    kx, ky = corners[None, :, 0], corners[None, :, 1]
+    hx, hy = (x + kx * c - ky * s)[..., None], (y + kx * s + ky * c)[..., None]    # (P, 4, 1)
+    gx, gy = jnp.roll(hx, -1, 1), jnp.roll(hy, -1, 1)                              # edge ends
+    ax, ay, bx, by = (segments[None, None, :, i, j] for i in (0, 1) for j in (0, 1))  # (1, 1, S)
+    crossing = ((_cross(hx, hy, gx, gy, ax, ay) * _cross(hx, hy, gx, gy, bx, by) < 0)
+                & (_cross(ax, ay, bx, by, hx, hy) * _cross(ax, ay, bx, by, gx, gy) < 0))
+    shape = crossing.shape
+    d1, o1x, o1y, t1 = _to_segment(hx, hy, ax, ay, bx, by)
+    d2, o2x, o2y, t2 = (jnp.roll(a, -1, 1) for a in (d1, o1x, o1y, t1))            # corner i+1
+    d3, q3x, q3y, _ = _to_segment(ax, ay, hx, hy, gx, gy)
+    d4, q4x, q4y, _ = _to_segment(bx, by, hx, hy, gx, gy)
+    full = lambda a: jnp.broadcast_to(a, shape)
+    kinds = ((d1, hx, hy, o1x, o1y, t1), (d2, gx, gy, o2x, o2y, t2),
+             (d3, q3x, q3y, ax, ay, None), (d4, q4x, q4y, bx, by, None))
+    return [(jnp.where(crossing, 0.0, d), full(px), full(py), full(ox), full(oy), t)
+            for d, px, py, ox, oy, t in kinds]
+
+
+def _over_candidates(reduce, arrays):
+    """``reduce`` (jnp.min or jnp.sum) over every kind, edge and segment: (P,)."""
+    parts = [reduce(a, axis=(1, 2)) for a in arrays]
+    return functools.reduce(jnp.minimum if reduce is jnp.min else jnp.add, parts)
+
+
+def _nearest_of(kinds):
+    """(d_obs (P,), tie weights per kind, nearest point (2, P)) of the candidates."""
+    dmin = _over_candidates(jnp.min, [k[0] for k in kinds])
+    # Where several points are (equally) nearest, e.g. a hull side parallel to a wall, the
+    # nearest point is their mean: the middle of the nearest stretch, not an arbitrary end.
+    w = [(k[0] <= dmin[:, None, None] + TIE_TOLERANCE).astype(dmin.dtype) for k in kinds]
+    total = _over_candidates(jnp.sum, w)
+    point = jnp.stack([_over_candidates(jnp.sum, [wk * k[3 + i] for wk, k in zip(w, kinds)]) / total
+                       for i in (0, 1)])
+    return dmin, w, point
 
 
 def hull_in_world(corners, eta):
@@ -121,33 +173,59 @@ def hull_in_world(corners, eta):
 
 
 def nearest_obstacle(corners, segments, eta):
-    """(d_obs, nearest obstacle point (2,)): exact distance between the hull rectangle and the
-    obstacle segments (0 where an edge crosses a segment); the point is the mean of the
-    candidate obstacle points within :data:`TIE_TOLERANCE` of the minimum."""
-    hull = hull_in_world(corners, eta)
-    p0, p1 = hull, jnp.roll(hull, -1, axis=0)              # (4, 2) hull edges
-    q0, q1 = segments[:, 0], segments[:, 1]                 # (S, 2)
-    P0, P1 = p0[:, None], p1[:, None]                       # (4, 1, 2)
-    Q0, Q1 = q0[None], q1[None]                             # (1, S, 2)
-    d1, n1 = _point_segment(P0, Q0, Q1)                     # hull corner to segment
-    d2, n2 = _point_segment(P1, Q0, Q1)
-    d3, _ = _point_segment(Q0, P0, P1)                      # segment end to hull edge
-    d4, _ = _point_segment(Q1, P0, P1)
-    shape = d1.shape
-    n3, n4 = jnp.broadcast_to(Q0, shape + (2,)), jnp.broadcast_to(Q1, shape + (2,))
-    # proper crossing of a hull edge and a segment
-    c1, c2 = _cross(P0, P1, Q0), _cross(P0, P1, Q1)
-    c3, c4 = _cross(Q0, Q1, P0), _cross(Q0, Q1, P1)
-    crossing = (c1 * c2 < 0) & (c3 * c4 < 0)
-    d = jnp.stack([d1, d2, d3, d4], -1)                     # (4, S, 4)
-    pts = jnp.stack([n1, n2, n3, n4], -2)                   # (4, S, 4, 2)
-    d = jnp.where(crossing[..., None], 0.0, d)
-    dmin = jnp.min(d)
-    # Where several points are (equally) nearest, e.g. a hull side parallel to a wall, the
-    # nearest point is their mean: the middle of the nearest stretch, not an arbitrary end.
-    w = (d <= dmin + TIE_TOLERANCE).astype(d.dtype)
-    point = jnp.einsum("...,...k->k", w, pts) / jnp.sum(w)
-    return dmin, point
+    """(d_obs (...), nearest obstacle point (..., 2)) at poses η (..., 3): the exact distance
+    between the hull rectangle (``corners`` (4, 2), body frame) and the obstacle
+    ``segments`` (S, 2, 2) (0 where an edge crosses a segment); the point is the mean of the
+    candidate obstacle points within :data:`TIE_TOLERANCE` of the minimum. ``corners`` and
+    ``segments`` are constants (numpy); derivatives are with respect to η only, and come
+    from the nearest candidates alone (:func:`_nearest_obstacle_program`)."""
+    eta = jnp.asarray(eta, jnp.float32)
+    program = _nearest_obstacle_program(np.asarray(corners, np.float32), np.asarray(segments, np.float32))
+    d, point = program(eta.reshape(-1, 3))
+    return d.reshape(eta.shape[:-1]), point.T.reshape(eta.shape[:-1] + (2,))
+
+
+def _nearest_obstacle_program(corners, segments):
+    """:func:`nearest_obstacle` on poses (P, 3) -> ((P,), (2, P)), with a JVP that costs
+    about one evaluation whatever the number of directions: the Jacobian with respect to η
+    is formed from the primal alone, then applied to the tangents. d_obs moves with its
+    nearest candidates' hull-side points (by the envelope theorem the obstacle-side point's
+    own motion does not change a distance to first order); the point moves where a hull
+    corner's nearest point slides along a segment."""
+
+    @jax.custom_jvp
+    def nearest(eta):
+        dmin, _, point = _nearest_of(_nearest_obstacle_kinds(corners, segments, eta))
+        return dmin, point
+
+    @nearest.defjvp
+    def nearest_jvp(primals, tangents):
+        (eta,), (eta_dot,) = primals, tangents
+        kinds = _nearest_obstacle_kinds(corners, segments, eta)
+        dmin, w, point = _nearest_of(kinds)
+        abx, aby = (segments[None, None, :, 1, i] - segments[None, None, :, 0, i] for i in (0, 1))
+        grad_d, at_min, grad_point = [], [], []
+        for (d, hx, hy, ox, oy, t), wk in zip(kinds, w):
+            lever_x, lever_y = hx - eta[:, 0, None, None], hy - eta[:, 1, None, None]   # from the origin
+            apart = d > 0
+            safe = jnp.where(apart, d, 1.0)
+            ux, uy = jnp.where(apart, (hx - ox) / safe, 0.0), jnp.where(apart, (hy - oy) / safe, 0.0)
+            # Ties share the derivative equally, as jnp.min's own JVP does.
+            m = (d == dmin[:, None, None]).astype(d.dtype)
+            at_min.append(m)
+            grad_d.append([m * g for g in (ux, uy, uy * lever_x - ux * lever_y)])
+            if t is not None:    # a corner's nearest point slides along its segment
+                rate = wk * ((t > 0) & (t < 1)) / (abx * abx + aby * aby)
+                along = [rate * g for g in (abx, aby, aby * lever_x - abx * lever_y)]
+                grad_point.append([[ab * r for r in along] for ab in (abx, aby)])
+        count, total = _over_candidates(jnp.sum, at_min), _over_candidates(jnp.sum, w)
+        jac_d = [_over_candidates(jnp.sum, [g[k] for g in grad_d]) / count for k in range(3)]
+        jac_point = [[_over_candidates(jnp.sum, [g[i][k] for g in grad_point]) / total for k in range(3)]
+                     for i in (0, 1)]
+        apply = lambda jac: sum(j * eta_dot[:, k] for k, j in enumerate(jac))
+        return (dmin, point), (apply(jac_d), jnp.stack([apply(row) for row in jac_point]))
+
+    return nearest
 
 
 class DockingEnv(PureJaxEnv):
@@ -179,7 +257,15 @@ class DockingEnv(PureJaxEnv):
 
     # ---------------------------------------------------------------- geometry
     def nearest_obstacle(self, eta):
-        return nearest_obstacle(jnp.asarray(self.corners), jnp.asarray(self.segments), eta)
+        """(d_obs (...), nearest obstacle point (..., 2)) at poses η (..., 3)."""
+        return nearest_obstacle(self.corners, self.segments, eta)
+
+    def obstacle_observations(self, eta):
+        """(d_obs, ψ̃_obs), each (...), at poses η (..., 3): observations 3 and 4."""
+        d_obs, q = self.nearest_obstacle(eta)
+        dx, dy = q[..., 0] - eta[..., 0], q[..., 1] - eta[..., 1]
+        c, s = jnp.cos(eta[..., 2]), jnp.sin(eta[..., 2])
+        return d_obs, wrap_angle(jnp.arctan2(-s * dx + c * dy, c * dx + s * dy))
 
     def berth_error(self, eta):
         """(distance, ψ̃, (x̃, ỹ) body frame) of the berth relative to the vessel."""
@@ -193,11 +279,8 @@ class DockingEnv(PureJaxEnv):
         """The 8 observations of a (single) vessel state."""
         eta, nu = ps.eta, ps.nu
         _, psi_err, rel = self.berth_error(eta)
-        d_obs, q = self.nearest_obstacle(eta)
-        delta = q - eta[:2]
-        c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
-        bearing = jnp.arctan2(-s * delta[0] + c * delta[1], c * delta[0] + s * delta[1])
-        return jnp.concatenate([rel, psi_err[None], d_obs[None], wrap_angle(bearing)[None], nu])
+        d_obs, bearing = self.obstacle_observations(eta)
+        return jnp.concatenate([rel, psi_err[None], d_obs[None], bearing[None], nu])
 
     def potential(self, ps: VesselState):
         w = self.reward_cfg
@@ -235,7 +318,7 @@ class DockingEnv(PureJaxEnv):
         psi = wrap_angle(bearing + jax.random.uniform(kpsi, (n,), jnp.float32, -noise, noise))
         u = jax.random.uniform(ku, (n,), jnp.float32, *st["surge"])
         eta = jnp.stack([x, y, psi], -1)
-        d_obs = jax.vmap(lambda e: self.nearest_obstacle(e)[0])(eta)
+        d_obs, _ = self.nearest_obstacle(eta)
         ok = d_obs >= float(st["min_clearance"])
         i = jnp.argmax(ok)  # first clear candidate (0 if none)
         nu = jnp.stack([u[i], 0.0, 0.0]).astype(jnp.float32)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.compilation import jit
-from lmtcfe_jax.envs.docking import VesselState, hull_in_world
+from lmtcfe_jax.envs.docking import hull_in_world
 
 DOCKING_POSE_TOLERANCE = (0.05, 0.05)   # m, rad: |d_obs|, |ψ̃_obs| mismatch still feasible
 
@@ -61,8 +61,7 @@ class DockingPose:
     def _obstacle(self, x):
         b = jnp.asarray(self.env.berth, jnp.float32)
         eta = _pose(b, x[..., 0], x[..., 1], x[..., 2], jnp)
-        flat = eta.reshape(-1, 3)
-        obs = _observe_at_rest(self.env)(flat)[:, 3:5].reshape(eta.shape[:-1] + (2,))
+        obs = jnp.stack(self.env.obstacle_observations(eta), -1)
         inside = jnp.all((eta[..., :2] >= jnp.asarray(self.env.basin_lower))
                          & (eta[..., :2] <= jnp.asarray(self.env.basin_upper)), -1)
         return obs, inside
@@ -90,24 +89,13 @@ class DockingPose:
 
 def docking_obstacle_observations(env, eta) -> np.ndarray:
     """(d_obs m, ψ̃_obs rad) (..., 2) the env's geometry gives at poses η (..., 3)."""
-    eta = np.asarray(eta, np.float32)
-    shape = eta.shape[:-1]
-    flat = jnp.asarray(eta.reshape(-1, 3))
-    obs = _observe_at_rest(env, jitted=True)(flat)
-    return np.asarray(obs)[:, 3:5].reshape(shape + (2,))
-
-
-_OBSERVE_CACHE: dict = {}
-
-
-def _observe_at_rest(env, jitted: bool = False):
-    """Observations at poses (P, 3) -> (P, 8), at rest; jitted once per env for host calls."""
     key = id(env)
-    if key not in _OBSERVE_CACHE:
-        def f(eta):
-            return jax.vmap(lambda e: env.observe(VesselState(eta=e, nu=jnp.zeros(3, jnp.float32))))(eta)
-        _OBSERVE_CACHE[key] = (env, f, jit(f))
-    return _OBSERVE_CACHE[key][2 if jitted else 1]
+    if key not in _OBSTACLE_CACHE:
+        _OBSTACLE_CACHE[key] = (env, jit(lambda e: jnp.stack(env.obstacle_observations(e), -1)))
+    return np.asarray(_OBSTACLE_CACHE[key][1](jnp.asarray(eta, jnp.float32)))
+
+
+_OBSTACLE_CACHE: dict = {}
 
 
 def docking_pose_feasibility(env, x, tolerance=DOCKING_POSE_TOLERANCE):
@@ -146,15 +134,11 @@ def pose_view_to_observation(env):
     env writes as −π, is the one point where the two differ."""
     berth = jnp.asarray(env.berth, jnp.float32)
 
-    def obstacle_at(eta):
-        obs = env.observe(VesselState(eta=eta, nu=jnp.zeros(3, jnp.float32)))
-        return obs[_POSE_OBSTACLE]
-
     def to_observation(x):
         x = jnp.asarray(x, jnp.float32)
         eta = _pose(berth, x[..., 0], x[..., 1], x[..., 2], jnp)
-        obstacle = jax.vmap(obstacle_at)(eta.reshape(-1, 3)).reshape(eta.shape[:-1] + (2,))
-        return jnp.concatenate([x[..., :3], obstacle, x[..., 3:]], -1)
+        d_obs, bearing = env.obstacle_observations(eta)
+        return jnp.concatenate([x[..., :3], d_obs[..., None], bearing[..., None], x[..., 3:]], -1)
 
     return to_observation
 
