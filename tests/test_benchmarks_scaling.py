@@ -40,6 +40,7 @@ def runs(tmp_path_factory):
     return {"dir": tmp, "scaling_out": scaling_out, "million_out": million_out, **outputs}
 
 
+@pytest.mark.slow
 def test_scaling_quick(runs):
     data = json.loads(runs["scaling_out"].read_text())
     assert set(data) == {"meta", "rows"}
@@ -62,6 +63,7 @@ def test_scaling_quick(runs):
     assert stem.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_million_states_small(runs):
     row = json.loads(runs["million_out"].read_text())
     printed = [json.loads(line) for line in runs["million"].splitlines() if line.startswith("{")]

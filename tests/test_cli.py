@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # ----------------------------------------------------------------------------- synthetic
+@pytest.mark.slow
 def test_cli_main_job_runs_and_writes_results(tmp_path, capsys):
     out = tmp_path / "out"
     cfg = tmp_path / "small.yaml"
@@ -39,6 +40,7 @@ def test_cli_rejects_unknown_config_keys(tmp_path):
 
 
 # ------------------------------------------------------------------------------ pendulum
+@pytest.mark.slow
 def test_pendulum_is_the_default_application_theta_change_mode(tmp_path, capsys):
     """The default job: change mode in the theta view with data support; the summary's
     quality fields agree with the arrays written."""
@@ -73,6 +75,7 @@ def test_pendulum_is_the_default_application_theta_change_mode(tmp_path, capsys)
     assert (out / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_pendulum_paper_objective_xy_view(tmp_path, capsys):
     """The paper's objective is one setting away (--mode contrast), here in the xy view on
     the unit circle."""
@@ -94,6 +97,7 @@ def test_pendulum_paper_objective_xy_view(tmp_path, capsys):
         assert np.allclose((arrays["states"][:, :2] ** 2).sum(1), 1.0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_pendulum_theta_target_mode(tmp_path, capsys):
     out = tmp_path / "theta"
     assert cli_main(["explain", "pendulum", "--view", "theta", "--mode", "target",
@@ -110,6 +114,7 @@ def test_pendulum_theta_target_mode(tmp_path, capsys):
     assert not (out / "figure.png").exists()
 
 
+@pytest.mark.slow
 def test_pendulum_config_file_then_options(tmp_path, capsys):
     """Options override --set, which overrides the file; xy without the projection
     reports the share of counterfactuals off the circle; a fixed target is used as given."""

@@ -96,6 +96,7 @@ def _sigint_as_in_a_terminal():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_leaves_the_previous_results(tmp_path):
     """A real SIGINT to `python -m lmtcfe_jax.cli` while it explains: exit 130, the
     previous run's results byte for byte, no partial folder beside them."""

@@ -49,6 +49,7 @@ def test_leaf_box_is_the_trees_closed_box(small_tree):
         np.testing.assert_array_equal(upper.astype(np.float32), np.asarray(tree.leaf_upper[leaf]))
 
 
+@pytest.mark.slow
 def test_compare_runs_every_method_on_the_same_states(tmp_path):
     methods = "lmtcfe,lmtcfe+correction,lmtcfe+target,lmtcfe+correction+projection,paper,wachter"
     compare.main(["--states", "16", "--methods", methods, "--out", str(tmp_path)])
@@ -69,6 +70,7 @@ def test_compare_runs_every_method_on_the_same_states(tmp_path):
     assert (tmp_path / "compare.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
     """benchmarks/breakdown.py: with one output the bounds are exact, so one leaf per state
     is open (the best); with five every state keeps at least its best leaf open."""

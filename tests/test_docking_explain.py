@@ -89,6 +89,7 @@ def test_pose_projection_makes_obstacle_observations_follow_the_pose(env, sample
     assert np.isnan(np.asarray(pose.project(moved[0], tight, upper))).all()
 
 
+@pytest.mark.slow
 def test_cli_docking_with_the_pose_projection_is_pose_consistent(tmp_path):
     out = tmp_path / "dock_pose"
     assert cli_main(["explain", "docking", "--states", "16", "--mode", "target", "--out", str(out),
@@ -125,6 +126,7 @@ def test_targets_shift_one_thruster():
     np.testing.assert_allclose(np.delete(t, 1, 1), np.delete(y, 1, 1))
 
 
+@pytest.mark.slow
 def test_cli_docking_runs_and_writes_its_files(tmp_path, capsys):
     """The default job: change mode in the pose view with data support; every
     counterfactual a consistent pose, the summary's shares those of the arrays written."""
@@ -157,6 +159,7 @@ def test_cli_docking_runs_and_writes_its_files(tmp_path, capsys):
     assert (out / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_cli_docking_target_mode_immutable_obstacle(tmp_path):
     out = tmp_path / "dock_t"
     assert cli_main(["explain", "docking", "--states", "32", "--mode", "target", "--set", "view=obs",

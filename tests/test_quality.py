@@ -8,6 +8,7 @@ import os
 import sys
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -19,6 +20,7 @@ ROW_FIELDS = {"app", "method", "label", "features", "states", "found", "valid", 
               "distinct_states", "states_per_s", "seconds"}
 
 
+@pytest.mark.slow
 def test_quality_table_and_validity_by_the_policy(tmp_path, monkeypatch):
     """The pendulum, the library's default job and Wachter: the table's fields, and the
     library's validity recomputed from the policy: half its counterfactuals are swapped for
