@@ -266,14 +266,20 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
                              options: ExplainOptions):
     """Lower bounds on D (the distance alone) for the modes with a hard requirement. Where
     the leaf problem has a closed form (:meth:`ExplainOptions.uses_exact_bounds`) each
-    leaf's optimum; else the cost of reaching each leaf's box, +inf where the output's
-    range over the box cannot meet the requirement (change: any asked (output,
-    direction); band: every output's band, within the output bounds). Shapes as
-    :func:`lmtcfe_jax.problem.lower_bounds`."""
+    leaf's optimum; the band with several outputs (no L0), the largest of its outputs'
+    optima one at a time (a relaxation); with L0, the cost of reaching each leaf's box,
+    +inf where the output's range over the box cannot meet the requirement (change: any
+    asked (output, direction); band: every output's band, within the output bounds).
+    Shapes as :func:`lmtcfe_jax.problem.lower_bounds`."""
     S, n = r.shape
-    if options.uses_exact_bounds(n, x.shape[1]):
+    if not options.sparse:
         offsets = (jnp.moveaxis(lower - x[:, None, :], -1, 0), jnp.moveaxis(upper - x[:, None, :], -1, 0))
-        return _leaf_optima(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
+        optima = _leaf_optima(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
+        if options.uses_exact_bounds(n, x.shape[1]):
+            return optima
+        # The band's optima in its outputs one at a time bound it below; shrunk by a relative
+        # 1e-5, so that float32 rounding never puts a bound above its leaf's solved D.
+        return optima * (1 - 1e-5)
     out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
     if options.mode == "change":
         lo, hi, asked = change_requirement(cons.change_up, cons.change_down)
@@ -352,19 +358,21 @@ def _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, o
     """D at each leaf's exact optimum (closed-form modes, no L0; see
     :func:`lmtcfe_jax.minimal_change.knapsack_costs`) from the boxes' offsets from the
     states, features first (d_lower, d_upper (m, S, K)), coef (K, n, m) or (S, K, n, m):
-    (S, K), +inf where none. Change: the cheapest asked (output, direction); band: the one
-    output's band within its bounds."""
+    (S, K), +inf where none. Change: the cheapest asked (output, direction); band: the
+    largest of the outputs' optima, each output's band alone within its bounds (the
+    optimum with one output, a lower bound on it with several)."""
     S, n = r.shape
     if coef.ndim == 3:
         coef, intercept = coef[None], intercept[None]
     out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]   # (S, 1, n)
-    best = jnp.full(feasible.shape, jnp.inf)
+    change = options.mode == "change"
+    best = jnp.full(feasible.shape, jnp.inf if change else 0.0)
     for i in range(n):
         c = jnp.moveaxis(coef[..., i, :], -1, 0)                              # (m, S|1, K)
         e0 = jnp.sum(coef[..., i, :] * x[:, None, :], axis=-1) + intercept[..., i] - r[:, None, i]
         for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
             cost = knapsack_costs(d_lower, d_upper, c, e0, lo, hi, wts.feature)
-            best = jnp.minimum(best, jnp.where(asked, cost, jnp.inf))
+            best = jnp.minimum(best, jnp.where(asked, cost, jnp.inf)) if change else jnp.maximum(best, cost)
     return jnp.where(feasible, best, jnp.inf)
 
 
