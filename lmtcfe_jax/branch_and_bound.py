@@ -367,13 +367,37 @@ def _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, o
     out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]   # (S, 1, n)
     change = options.mode == "change"
     best = jnp.full(feasible.shape, jnp.inf if change else 0.0)
+    outputs = []
     for i in range(n):
         c = jnp.moveaxis(coef[..., i, :], -1, 0)                              # (m, S|1, K)
         e0 = jnp.sum(coef[..., i, :] * x[:, None, :], axis=-1) + intercept[..., i] - r[:, None, i]
         for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
             cost = knapsack_costs(d_lower, d_upper, c, e0, lo, hi, wts.feature)
             best = jnp.minimum(best, jnp.where(asked, cost, jnp.inf)) if change else jnp.maximum(best, cost)
+            outputs.append((c, e0, lo, hi))
+    if not change and n > 1:
+        best = jnp.maximum(best, _combined_band_cost(d_lower, d_upper, outputs, wts))
     return jnp.where(feasible, best, jnp.inf)
+
+
+def _combined_band_cost(d_lower, d_upper, outputs, wts):
+    """The band's bands (c (m, ...), e0, lo, hi) summed into one requirement, weighted by
+    how far each is missed at the box point nearest the state (u_i > 0 where e_i must rise
+    to lo_i, < 0 where it must fall to hi_i): u . e >= sum of u_i times the band edge it
+    must reach, implied by the bands together. Its exact optimum (a fractional knapsack)
+    bounds the band's optimum below where the outputs pull on the same features."""
+    m = d_lower.shape[0]
+    near = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
+    weights, edge = [], 0.0
+    for (c, e0, lo, hi), v in zip(outputs, wts.output):
+        e_near = e0 + sum_in_order(c[j] * near[j] for j in range(m))
+        u = jnp.where(e_near < lo, v * (lo - e_near), jnp.where(e_near > hi, -v * (e_near - hi), 0.0))
+        u = jnp.where(lo > hi, 0.0, u)   # an empty band: its own optimum is +inf already
+        weights.append(u)
+        edge = edge + jnp.where(u > 0, u * lo, jnp.where(u < 0, u * hi, 0.0))
+    coef = jnp.stack([sum_in_order(u * c[j] for u, (c, *_) in zip(weights, outputs)) for j in range(m)])
+    e0 = sum_in_order(u * e0 for u, (_, e0, *_) in zip(weights, outputs))
+    return knapsack_costs(d_lower, d_upper, coef, e0, edge, jnp.inf, wts.feature)
 
 
 def _reach_costs(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options):
