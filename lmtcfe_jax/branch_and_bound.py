@@ -12,12 +12,12 @@ import jax.numpy as jnp
 from lmtcfe_jax.batching import map_selected_chunks, vmap_clear_of_epilogue
 from lmtcfe_jax.compilation import sum_in_order
 from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
-                                       solve_band, solve_change)
+                                       solve_band, solve_band_lp, solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, feasible_box_offsets, leaf_problem,
                                 lower_bounds, matvec, objective, refined_lower_bound)
-from lmtcfe_jax.solve import output_bounds_met, solve_leaf
+from lmtcfe_jax.solve import output_bounds_met, solve_leaf, subset_enumeration
 
 FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most this
 # Refined bounds: pairs refined per step, in solve slots (refining one costs a fraction of
@@ -257,6 +257,11 @@ def leaf_solver(options: ExplainOptions, cons: Constraints):
     closed_form = closed_form_solver(options, cons)
     if closed_form is not None:
         return lambda sub, wts, curvature: closed_form(sub, wts)[0]
+    if options.target_band and not options.sparse:
+        return lambda sub, wts, curvature: solve_band_lp(sub, wts)[0]
+    if options.target_band and cons.input_lower.shape[0] <= options.solver.max_subset_dim:
+        # Exact L0: the exact LP per support.
+        return lambda sub, wts, curvature: subset_enumeration(sub, wts, lambda q: solve_band_lp(q, wts)[0])
     return functools.partial(solve_leaf, opts=options.solver, contrast=options.contrast,
                              output_bounded=options.output_bounded or options.target_band, sparse=options.sparse,
                              feasibility=options.feasibility)

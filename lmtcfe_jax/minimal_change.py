@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.compilation import ordered_sum, sum_in_order
-from lmtcfe_jax.problem import LeafProblem, Weights
+from lmtcfe_jax.problem import LeafProblem, Weights, matvec
 
 MAX_SUBSET_DIM = 10   # with L0: 2^m supports enumerated per leaf problem
 
@@ -168,3 +168,84 @@ def distance_lower_bounds(x, lower, upper, coef, intercept, r, feasible, wts: We
     meets = (e_hi[..., output] >= lo[:, None, :]) & (e_lo[..., output] <= hi[:, None, :]) & (lo <= hi)[:, None, :]
     reachable = jnp.any(meets, axis=-1) if any_of else jnp.all(meets, axis=-1)
     return jnp.where(feasible & reachable, base, jnp.inf)
+
+
+# The band LP's dual simplex: a basic value counts as within its bounds to this many of its
+# scales (output or feature scales), and pivots on smaller entries (relative to the row)
+# are refused.
+BAND_LP_TOLERANCE = 1e-6
+BAND_LP_PIVOT_TOLERANCE = 1e-7
+BAND_LP_PIVOTS_PER_VARIABLE = 4   # the cap on pivots: this many per feature and output
+
+
+def solve_band_lp(p: LeafProblem, wts: Weights):
+    """The hard band with several outputs in one leaf, exactly (unbatched): the nearest x'
+    of the box (weighted L1, no L0) with ``e_lower <= e0 + C (x' - x) <= e_upper``.
+
+    A bounded dual simplex with one row per output: from the box point nearest x (d0, the
+    cheapest point, so every move's reduced cost w_j >= 0: dual feasible), the variables
+    are the moves up p and down q from d0 (cost w_j per unit, bounded by the box) and the
+    outputs' errors s = e(d0) + C (p - q) (bounded by the band), the basis starts as the
+    errors and each pivot brings the most violated error (in output scales) to its band's
+    edge by the move with the least reduced cost per unit of it. A row that no move can
+    fix means no point of the box meets the band. Returns x' (m,) and its D (), +inf where
+    none meets the band or the pivots ran out (a cap of BAND_LP_PIVOTS_PER_VARIABLE * (n + m))."""
+    n, m = p.coef.shape
+    N = 2 * m + n
+    d_lower, d_upper = p.lower - p.x, p.upper - p.x
+    d0 = jnp.clip(0.0, d_lower, d_upper)
+    lower = jnp.concatenate([jnp.zeros(2 * m), p.e_lower])
+    upper = jnp.concatenate([d_upper - d0, d0 - d_lower, p.e_upper])
+    scale = jnp.concatenate([1 / wts.feature, 1 / wts.feature, 1 / jnp.sqrt(wts.output)])
+    movable = upper > lower
+    # B^-1 A with the basis B = -I of the errors' columns in C p - C q - s = -e(d0).
+    start = (jnp.concatenate([-p.coef, p.coef, jnp.eye(n)], axis=1),
+             jnp.concatenate([jnp.zeros(2 * m), p.e0 + matvec(p.coef, d0)]),
+             jnp.arange(2 * m, N), jnp.zeros(N, bool),
+             jnp.concatenate([wts.feature, wts.feature, jnp.zeros(n)]),
+             jnp.int32(0), jnp.bool_(False), jnp.bool_(False))
+
+    def violations(state):
+        tableau, value, basis = state[:3]
+        below = (lower[basis] - value[basis]) / scale[basis]
+        above = (value[basis] - upper[basis]) / scale[basis]
+        return below, above
+
+    def running(state):
+        return ~state[6] & ~state[7] & (state[5] < BAND_LP_PIVOTS_PER_VARIABLE * (n + m))
+
+    def pivot(state):
+        tableau, value, basis, at_upper, reduced, count, _, _ = state
+        below, above = violations(state)
+        worst = jnp.maximum(below, above)
+        r = jnp.argmax(worst)
+        optimal = worst[r] <= BAND_LP_TOLERANCE
+        rising = below[r] >= above[r]
+        row = tableau[r]
+        basic = jnp.zeros(N, bool).at[basis].set(True)
+        alpha = jnp.where(rising, -row, row)   # > 0: raising that variable moves the row's way
+        big = BAND_LP_PIVOT_TOLERANCE * jnp.max(jnp.abs(row))
+        eligible = movable & ~basic & jnp.where(at_upper, alpha < -big, alpha > big)
+        ratio = jnp.where(eligible, jnp.abs(reduced) / jnp.where(eligible, jnp.abs(alpha), 1.0), jnp.inf)
+        j = jnp.argmin(ratio)
+        infeasible = ~optimal & ~jnp.isfinite(ratio[j])
+        k = basis[r]
+        edge = jnp.where(rising, lower[k], upper[k])
+        step = (value[k] - edge) / row[j]
+        column = tableau[:, j]
+        new_value = value.at[basis].add(-column * step).at[j].add(step).at[k].set(edge)
+        new_row = row / row[j]
+        new_tableau = (tableau - column[:, None] * new_row[None, :]).at[r].set(new_row)
+        new_reduced = (reduced - reduced[j] * new_row).at[j].set(0.0)
+        moved = (new_tableau, new_value, basis.at[r].set(j), at_upper.at[k].set(~rising), new_reduced)
+        keep = optimal | infeasible
+        state = jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), (tableau, value, basis, at_upper,
+                                                                                    reduced), moved)
+        return state + (count + 1, optimal, infeasible)
+
+    final = jax.lax.while_loop(running, pivot, start)
+    value = final[1]
+    optimal = ~final[7] & (jnp.max(jnp.maximum(*violations(final))) <= BAND_LP_TOLERANCE)
+    d = jnp.clip(d0 + value[:m] - value[m:2 * m], d_lower, d_upper)
+    cost = sum_in_order(wts.feature[j] * jnp.abs(d[j]) for j in range(m))
+    return p.x + d, jnp.where(optimal & p.feasible, cost, jnp.inf)

@@ -8,7 +8,6 @@ give the rows explain() reports as INVALID_INPUT and OUT_OF_RANGE."""
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 
 import jax
@@ -66,11 +65,6 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         raise TypeError(f"expected target_band to be a bool, got {target_band!r}")
     if target_band and mode != "target":
         raise ValueError("target_band makes the target tolerance a hard constraint: pass mode='target'")
-    if target_band and tree.num_outputs > 1:
-        warnings.warn("target_band with several outputs: each leaf's LP is solved by an augmented Lagrangian and an "
-                      "active set, not exactly; a counterfactual meets the band under the tree but may lie farther "
-                      "than the nearest one, and a state may be reported infeasible where one exists (README, "
-                      "'The problem solved')", stacklevel=3)
     if support not in SUPPORTS:
         raise ValueError(f"unknown support {support!r}, expected one of {SUPPORTS}")
     if not (isinstance(min_support, (int, np.integer)) and not isinstance(min_support, bool) and min_support >= 0):

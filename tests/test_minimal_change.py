@@ -128,22 +128,17 @@ def test_change_mode_equals_the_milp_over_every_leaf(case):
         np.testing.assert_array_equal(x_cf[immutable], states[b][immutable])
 
 
-# (case, the target's shift from the tree's output per output, in output scales). With 3
-# and 4 outputs the per-leaf LP solver (augmented Lagrangian, active set) is not exact: in
-# 60 states, 17 of 37 and 28 of 39 feasible ones came out above the LP optimum (up to 1.3%
-# with 4; one with 3 reported infeasible), and 3 of 15 with 2 outputs (up to 7%; explain()
-# warns). Strict: they fail once it is exact.
-INEXACT_BAND = pytest.mark.xfail(strict=True, reason="band with several outputs: the leaf LP is not solved exactly")
+# (case, the target's shift from the tree's output, per output, in output scales). With
+# several outputs each leaf is an LP (with L0, one per support), and the leaves' bounds
+# (each output alone, the missed bands summed) prune before it is solved.
 BAND_CASES = [(case, (0.5,) * case[2]) for case in CASES[:4]] + [
-    pytest.param((7, 4, 3, 24, 0.0, [2]), (0.2, -0.2, 0.2), marks=INEXACT_BAND),
-    pytest.param((8, 5, 4, 30, 0.0, None), (0.2, -0.2, 0.2, -0.2), marks=INEXACT_BAND)]
+    ((4, 3, 3, 16, 0.1, [0]), (0.2, -0.2, 0.2)), ((7, 4, 3, 24, 0.0, [2]), (0.2, -0.2, 0.2)),
+    ((8, 5, 4, 30, 0.0, None), (0.2, -0.2, 0.2, -0.2))]
 
 
 @pytest.mark.parametrize("case, shift", BAND_CASES)
 def test_target_band_equals_the_lp_over_every_leaf(case, shift):
     (seed, m, n, leaves, lam, imm) = case
-    if lam > 0 and n > 1:
-        pytest.skip("band with L0 and several outputs: the convex solver per support (m <= 4) is not exact to 1e-5")
     tree = _tree(m, n, leaves, seed)
     rng = np.random.default_rng(seed + 10)
     lower, upper = np.asarray(tree.data_lower), np.asarray(tree.data_upper)
