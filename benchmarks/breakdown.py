@@ -3,9 +3,10 @@
     python benchmarks/breakdown.py [--states 1000] [--apps pendulum,docking] [--beta 10] [--repeats 7]
 
 For each application, on the same on-policy states and targets as ``compare.py`` (target
-mode, candidates="all"), each part timed on its own, compiled apart, with the tree passed
-as a traced argument as ``explain`` does (a tree baked in as a constant runs faster, and
-would flatter the parts):
+mode, candidates="all"), each part timed on its own, compiled apart with the library's
+compiler options (as explain is: without them jax 0.10 hands the bounds' small sums to
+YNNPACK, 4.7x slower), with the tree passed as a traced argument as ``explain`` does (a
+tree baked in as a constant runs faster, and would flatter the parts):
 
 * ``explain_ms``: the whole call (median of ``--repeats``), and ``host_ms``, the time until
   it returns without waiting for the result (argument checks and dispatch);
@@ -42,6 +43,7 @@ import numpy as np
 from benchmarks.compare import application
 from benchmarks.provenance import library_info, load_average
 from lmtcfe_jax import explain
+from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.options import auto_state_chunk
 from lmtcfe_jax.problem import Constraints, Weights, feasible_box, leaf_problem, lower_bounds, refined_lower_bound
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, solve_leaf
@@ -88,7 +90,7 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
     best = jnp.asarray(result.objective[:, 0])
     below = lambda bound, j: bound < j[:, None] * (1 + 1e-6) + 1e-12   # the leaves left open
 
-    @functools.partial(jax.jit, static_argnames="count")
+    @jit(static_argnames="count")
     def open_leaves(tree, x, r, j, count):
         """Per state, the leaves whose bound is below its best J: (usable, L) bool, or their
         number (usable,) with ``count``, reduced inside each chunk as explain consumes the
@@ -114,7 +116,7 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
         pick = np.arange(lanes) % len(pair_state)
         s_idx, l_idx = jnp.asarray(pair_state[pick]), jnp.asarray(pair_leaf[pick])
         for label, opts in (("whole", SolverOptions()), ("first_order", SolverOptions(active_set_iterations=0))):
-            @jax.jit
+            @jit
             def solve(tree, x, r, opts=opts):
                 sub = jax.vmap(leaf_problem, (None, 0, 0, 0, None))(tree, l_idx, x[s_idx], r[s_idx], cons)
                 return jax.vmap(lambda p, c: solve_leaf(p, wts, c, opts, False, False, False))(sub, curvature[l_idx])
@@ -123,7 +125,7 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
     if n > 1:  # target mode with several outputs: open leaves' bounds are refined first
         sweeps = SolverOptions().refine_sweeps
 
-        @jax.jit
+        @jit
         def refine(tree, x, r, s_idx, l_idx):
             sub = jax.vmap(leaf_problem, (None, 0, 0, 0, None))(tree, l_idx, x[s_idx], r[s_idx], cons)
             return jax.vmap(refined_lower_bound, (0, None, None))(sub, wts, sweeps)
