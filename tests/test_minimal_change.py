@@ -160,6 +160,56 @@ def test_target_band_equals_the_lp_over_every_leaf(case, shift):
         assert np.all(miss <= 1e-4 * np.asarray(tree.output_scale)), miss
 
 
+def test_band_lp_equals_highs_on_docking_sized_leaves():
+    """The band's per-leaf LP (m = 8, n = 5, the docking size) on 400 random leaf problems,
+    the state inside or outside the box, some with no point meeting the band: the
+    optimum D equals HiGHS's to 1e-5 relative, x' lies in the box and meets the band, and
+    +inf exactly where the LP is infeasible."""
+    from scipy.optimize import linprog
+
+    from lmtcfe_jax.minimal_change import solve_band_lp
+    from lmtcfe_jax.problem import LeafProblem, Weights
+
+    B, m, n = 400, 8, 5
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(B, m))
+    centre = x + rng.normal(scale=0.7, size=(B, m))
+    half = rng.uniform(0.2, 1.5, size=(B, m))
+    lower, upper = centre - half, centre + half
+    coef = rng.normal(size=(B, n, m))
+    e0 = rng.normal(size=(B, n))
+    # Bands around the output at a random point of the box, moved by a few of their widths.
+    inside = rng.uniform(lower, upper)
+    width = rng.uniform(0.05, 0.6, size=(B, n))
+    mid = e0 + np.einsum("bnm,bm->bn", coef, inside - x) + rng.normal(scale=2.0, size=(B, n)) * width
+    e_lower, e_upper = mid - width, mid + width
+    feature_weight = rng.uniform(0.5, 2.0, size=m)
+    f32 = lambda a: np.asarray(a, np.float32)
+    problems = LeafProblem(f32(x), f32(lower), f32(upper), f32(coef), f32(e0), f32(e_lower), f32(e_upper),
+                           np.ones(B, bool))
+    wts = Weights(f32(feature_weight), np.ones(n, np.float32), np.full(m, 1e-6, np.float32), np.float32(0.0),
+                  np.float32(0.0))
+    x_new, cost = (np.asarray(a, np.float64) for a in jax.jit(jax.vmap(lambda p: solve_band_lp(p, wts)))(problems))
+    infeasible = 0
+    for b in range(B):
+        # Exact in float64 from the float32 data: d = up - down, cost w (up + down).
+        xb, lo, hi, c, e, el, eu = (np.asarray(a[b], np.float32).astype(np.float64)
+                                    for a in (x, lower, upper, coef, e0, e_lower, e_upper))
+        w = feature_weight.astype(np.float32).astype(np.float64)
+        ref = linprog(np.r_[w, w], A_ub=np.block([[c, -c], [-c, c], [np.eye(m), -np.eye(m)], [-np.eye(m), np.eye(m)]]),
+                      b_ub=np.r_[eu - e, e - el, hi - xb, xb - lo], bounds=(0, None), method="highs")
+        if ref.status == 2:
+            infeasible += 1
+            assert not np.isfinite(cost[b]), b
+            continue
+        assert ref.status == 0, ref.message
+        assert abs(cost[b] - ref.fun) <= 1e-5 * (1 + ref.fun), (b, cost[b], ref.fun)
+        assert np.all(x_new[b] >= lo - 1e-6) and np.all(x_new[b] <= hi + 1e-6), b
+        e_new = e + c @ (x_new[b] - xb)
+        assert np.all(e_new >= el - 1e-4) and np.all(e_new <= eu + 1e-4), (b, e_new, el, eu)
+    assert 0 < infeasible < B // 2, infeasible
+
+
 def test_data_support_keeps_counterfactuals_where_the_leaf_was_fitted():
     tree = _tree(3, 1, 16, 5)
     assert int(np.min(tree.support_count)) >= 0   # fitted here: the support is recorded
