@@ -21,7 +21,9 @@ a fractional knapsack: from the box point nearest x (:math:`d^0`, the cheapest p
 the box), each coordinate moves g at a constant cost per unit (:math:`w_j / |c_j|`, up to
 the box's room in the helpful direction), so filling the shortfall with the cheapest
 coordinates first is optimal. With :math:`\lambda > 0` every support of the moving
-coordinates is tried (``2^m`` of them; m up to :data:`MAX_SUBSET_DIM`).
+coordinates is tried (``2^m`` of them; m up to :data:`MAX_SUBSET_DIM`). The band with
+several outputs moves several linear functions at once: an LP per leaf, solved exactly by
+:func:`solve_band_lp`.
 """
 
 from __future__ import annotations
