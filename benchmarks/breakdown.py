@@ -11,6 +11,9 @@ tree baked in as a constant runs faster, and would flatter the parts):
 * ``explain_ms``: the whole call (median of ``--repeats``), and ``host_ms``, the time until
   it returns without waiting for the result (argument checks and dispatch);
 * ``bounds_ms``: the lower bounds of every leaf for every state, in explain's state chunks;
+  ``bounds_flops_per_state`` (the operations XLA's cost analysis counts in one chunk's
+  bound pass, per state), ``bounds_gflops_achieved`` and its share of the CPU's nominal
+  peak (``machine_peak_fp32``, :func:`benchmarks.provenance.peak_fp32_gflops`);
 * ``leaves_open``: per state, the leaves whose bound is below the state's best J, which
   the branch and bound has to solve (mean and max; 1 where the bounds are exact);
 * ``solve_us_per_lane``: one leaf solve per lane, over the open (state, leaf) pairs, at
@@ -41,9 +44,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.compare import application
-from benchmarks.provenance import library_info, load_average
+from benchmarks.provenance import library_info, load_average, peak_fp32_gflops
 from lmtcfe_jax import explain
-from lmtcfe_jax.compilation import jit
+from lmtcfe_jax.compilation import COMPILER_OPTIONS, jit
 from lmtcfe_jax.options import auto_state_chunk
 from lmtcfe_jax.problem import Constraints, Weights, feasible_box, leaf_problem, lower_bounds, refined_lower_bound
 from lmtcfe_jax.solve import SolverOptions, leaf_curvature, solve_leaf
@@ -90,22 +93,31 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
     best = jnp.asarray(result.objective[:, 0])
     below = lambda bound, j: bound < j[:, None] * (1 + 1e-6) + 1e-12   # the leaves left open
 
+    def one_chunk(tree, xrj, count):
+        x, r, j = xrj
+        lo, hi, ok = boxes(tree, jnp.arange(L), x, cons)
+        is_open = below(lower_bounds(x, r, lo, hi, tree.coef, tree.intercept, ok, cons, wts, False), j)
+        return jnp.sum(is_open, axis=1) if count else is_open
+
     @jit(static_argnames="count")
     def open_leaves(tree, x, r, j, count):
         """Per state, the leaves whose bound is below its best J: (usable, L) bool, or their
         number (usable,) with ``count``, reduced inside each chunk as explain consumes the
         bounds (the timed form: a whole (chunk, L) result written out per chunk is slower
         than the bounds themselves)."""
-        def one_chunk(xrj):
-            x, r, j = xrj
-            lo, hi, ok = boxes(tree, jnp.arange(L), x, cons)
-            is_open = below(lower_bounds(x, r, lo, hi, tree.coef, tree.intercept, ok, cons, wts, False), j)
-            return jnp.sum(is_open, axis=1) if count else is_open
-        out = jax.lax.map(one_chunk, (x[:usable].reshape(-1, chunk, m), r[:usable].reshape(-1, chunk, n),
-                                      j[:usable].reshape(-1, chunk)))
+        out = jax.lax.map(lambda xrj: one_chunk(tree, xrj, count),
+                          (x[:usable].reshape(-1, chunk, m), r[:usable].reshape(-1, chunk, n),
+                           j[:usable].reshape(-1, chunk)))
         return out.reshape(usable, *out.shape[2:])
 
     bounds_ms = median_ms(lambda: open_leaves(tree, states, targets, best, True), repeats) * num_states / usable
+    # The operations XLA counts in one chunk's bound pass (a loop's body is counted once).
+    chunk_program = jax.jit(functools.partial(one_chunk, count=True), compiler_options=COMPILER_OPTIONS)
+    chunk_cost = chunk_program.lower(tree, (states[:chunk], targets[:chunk], best[:chunk])).compile().cost_analysis()
+    chunk_cost = chunk_cost[0] if isinstance(chunk_cost, (list, tuple)) else chunk_cost
+    bounds_flops_per_state = float(chunk_cost.get("flops", float("nan"))) / chunk
+    peak = peak_fp32_gflops()
+    bounds_gflops = bounds_flops_per_state * num_states / (bounds_ms * 1e6)
     open_count = np.asarray(open_leaves(tree, states, targets, best, True))
     is_open = np.asarray(open_leaves(tree, states, targets, best, False))
 
@@ -141,6 +153,9 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
         "explain_ms": round(explain_ms, 2), "states_per_s": round(1e3 * num_states / explain_ms),
         "host_ms": round(1e3 * float(np.median(host)), 3),
         "bounds_ms": round(bounds_ms, 2), "bounds_us_per_state": round(1e3 * bounds_ms / num_states, 2),
+        "bounds_flops_per_state": round(bounds_flops_per_state), "bounds_gflops_achieved": round(bounds_gflops, 2),
+        "machine_peak_fp32": peak,
+        "bounds_share_of_peak": (round(bounds_gflops / peak["peak_gflops"], 4) if peak["peak_gflops"] else None),
         "leaves_open_mean": round(float(open_count.mean()), 2), "leaves_open_max": int(open_count.max()),
         "solve_us_per_lane": solves, **refined,
         "black_box_ms": round(median_ms(lambda: app.black_box(states), repeats), 3),

@@ -83,6 +83,8 @@ def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
     docking = records["docking"]
     assert 1.0 <= docking["leaves_open_after_refinement_mean"] <= docking["leaves_open_mean"]
     assert records["pendulum"]["leaves_open_after_refinement_mean"] is None   # one output: exact already
+    # Docking's leaves are more, with more features and outputs: more work per state.
+    assert docking["bounds_flops_per_state"] > records["pendulum"]["bounds_flops_per_state"] > 0
     for r in records.values():
-        assert r["states"] == 64 and r["explain_ms"] > 0 and r["bounds_ms"] > 0
+        assert r["states"] == 64 and r["explain_ms"] > 0 and r["bounds_ms"] > 0 and r["bounds_gflops_achieved"] > 0
         assert set(r["solve_us_per_lane"]) == {f"{k}_{n}" for k in ("whole", "first_order") for n in (64, 1024)}
