@@ -271,8 +271,9 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
                              options: ExplainOptions):
     """Lower bounds on D (the distance alone) for the modes with a hard requirement. Where
     the leaf problem has a closed form (:meth:`ExplainOptions.uses_exact_bounds`) each
-    leaf's optimum; the band with several outputs (no L0), the largest of its outputs'
-    optima one at a time (a relaxation); with L0, the cost of reaching each leaf's box,
+    leaf's optimum; the band with several outputs (no L0), the larger of two relaxations
+    of its LP (its outputs' bands one at a time, and the missed bands summed: see
+    :func:`_leaf_optima`); with L0, the cost of reaching each leaf's box,
     +inf where the output's range over the box cannot meet the requirement (change: any
     asked (output, direction); band: every output's band, within the output bounds).
     Shapes as :func:`lmtcfe_jax.problem.lower_bounds`."""
@@ -282,8 +283,8 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
         optima = _leaf_optima(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
         if options.uses_exact_bounds(n, x.shape[1]):
             return optima
-        # The band's optima in its outputs one at a time bound it below; shrunk by a relative
-        # 1e-5, so that float32 rounding never puts a bound above its leaf's solved D.
+        # The band's relaxations bound it below; shrunk by a relative 1e-5, so that float32
+        # rounding never puts a bound above its leaf's solved D.
         return optima * (1 - 1e-5)
     out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
     if options.mode == "change":
@@ -365,7 +366,8 @@ def _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, o
     states, features first (d_lower, d_upper (m, S, K)), coef (K, n, m) or (S, K, n, m):
     (S, K), +inf where none. Change: the cheapest asked (output, direction); band: the
     largest of the outputs' optima, each output's band alone within its bounds (the
-    optimum with one output, a lower bound on it with several)."""
+    optimum with one output), and with several outputs of the missed bands summed into one
+    (:func:`_combined_band_cost`): a lower bound on the leaf's optimum."""
     S, n = r.shape
     if coef.ndim == 3:
         coef, intercept = coef[None], intercept[None]

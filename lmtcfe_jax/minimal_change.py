@@ -208,7 +208,7 @@ def solve_band_lp(p: LeafProblem, wts: Weights):
              jnp.int32(0), jnp.bool_(False), jnp.bool_(False))
 
     def violations(state):
-        tableau, value, basis = state[:3]
+        value, basis = state[1], state[2]
         below = (lower[basis] - value[basis]) / scale[basis]
         above = (value[basis] - upper[basis]) / scale[basis]
         return below, above
