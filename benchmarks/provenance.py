@@ -54,7 +54,9 @@ def peak_fp32_gflops() -> dict:
     fields = {k.strip(): v.strip() for k, v in fields.items()}
     flags = fields.get("flags", "").split()
     lanes = 16 if "avx512f" in flags else 8 if "avx2" in flags else 4
-    ghz = float(fields.get("cpu MHz", "nan")) / 1e3
+    if "cpu MHz" not in fields:
+        return {"peak_gflops": None}
+    ghz = float(fields["cpu MHz"]) / 1e3
     cores = os.cpu_count() or 1
     return {"peak_gflops": round(cores * ghz * lanes * 2 * 2, 1), "cores": cores, "ghz": round(ghz, 3),
             "simd_lanes": lanes}
