@@ -9,13 +9,14 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import MIN_ROWS, pad_rows, vmap_clear_of_epilogue
+from lmtcfe_jax.batching import MIN_ROWS, map_selected_chunks, pad_rows, vmap_clear_of_epilogue
 from lmtcfe_jax.branch_and_bound import leaf_solver, requirement_problem, tightened, usable_points
 from lmtcfe_jax.minimal_change import change_margin
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.problem import leaf_problem, matvec, objective_of_error
 from lmtcfe_jax.solve import leaf_curvature, solve_leaf
 
+CORRECTION_CHUNK = 256   # states per chunk of the correction rounds
 TARGET_CHUNK = 32   # states per chunk of the target rounds
 TRUST_RADIUS = 0.1  # target rounds: the first trust region, feature scales each way
 # Correction in the modes with a hard requirement aims past it, a margin for the error of
@@ -49,115 +50,162 @@ def requirement_miss(y, r, cons, options: ExplainOptions, output_scale):
     return miss
 
 
-def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, options: ExplainOptions,
-            rounds: int, target_rounds: int):
-    """Black-box correction of S states' k counterfactuals: ``rounds`` Gauss-Newton rounds
-    in the leaf box (``correction_rounds``), then ``target_rounds`` trust-region rounds on
-    those that miss the target, from the counterfactuals and from the state (see
-    :func:`lmtcfe_jax.explain`'s ``target_rounds``). x: (S, m), r: (S, n), x_cf: (S, k, m),
-    leaf, valid: (S, k), y_bb: (S, k, n) the black box at x_cf. Returns x_cf, leaf, valid,
-    y_bb, best first by the black-box objective (where the options have target rounds,
-    those meeting the target first)."""
-    black_box, solver, contrast = options.black_box, options.solver, options.contrast
-    output_bounded, sparse, feasibility = options.output_bounded, options.sparse, options.feasibility
-    target_tolerance = options.target_tolerance
-    S, k, m = x_cf.shape
-    n = r.shape[1]
-    aim = cons._replace(
+def _aim(cons):
+    """The constraints correction aims at: past the requirement by CHANGE_AIM / BAND_AIM."""
+    return cons._replace(
         change_up=None if cons.change_up is None else CHANGE_AIM * cons.change_up,
         change_down=None if cons.change_down is None else CHANGE_AIM * cons.change_down,
         band=None if cons.band is None else BAND_AIM * cons.band)
-    per_slot = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), aim, options), (None, 0, None, None, None))
-    sub = tightened(jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, jnp.maximum(leaf, 0), x, r, cons),
-                     feasibility)
-    band = 0.9 * target_tolerance * output_scale   # a margin for the linearisation's error
-    lo_in = jnp.where(cons.immutable, x, cons.input_lower)[:, None, :]
-    hi_in = jnp.where(cons.immutable, x, cons.input_upper)[:, None, :]
 
-    def black_box_objective(z, y, valid):
-        return jnp.where(valid, objective_of_error(z - x[:, None, :], y - r[:, None, :], wts), jnp.inf)
 
-    def miss(y):
-        if not options.checks_requirement:
+class _Rounds:
+    """What the correction rounds of S states share: their leaf problems (aimed past the
+    requirement), the black box's linearisation, one solve-and-keep step, the ranking."""
+
+    def __init__(self, x, r, *, cons, wts, output_scale, options: ExplainOptions):
+        self.x, self.r, self.cons, self.wts, self.output_scale, self.options = x, r, cons, wts, output_scale, options
+        self.aim = _aim(cons)
+
+    def leaf_problems(self, tree, leaf):
+        """The problems of the slots in their leaves (S, k), aimed past the requirement."""
+        per_slot = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), self.aim, self.options),
+                            (None, 0, None, None, None))
+        sub = jax.vmap(per_slot, (None, 0, 0, 0, None))(tree, jnp.maximum(leaf, 0), self.x, self.r, self.cons)
+        return tightened(sub, self.options.feasibility)
+
+    def objective(self, z, y, valid):
+        """The black-box J of points z (S, k, m) with outputs y; +inf where not valid."""
+        return jnp.where(valid, objective_of_error(z - self.x[:, None, :], y - self.r[:, None, :], self.wts), jnp.inf)
+
+    def miss(self, y):
+        """How far outputs y (S, k, n) miss the requirement (0 where met, and in the modes
+        without one)."""
+        if not self.options.checks_requirement:
             return jnp.zeros(y.shape[:2])
-        return requirement_miss(y, r, cons, options, output_scale)
+        return requirement_miss(y, self.r, self.cons, self.options, self.output_scale)
 
-    def linearised(sub, x_cf, y_bb, valid):  # the slots' problems with the black box's linearisation
-        slots = x_cf.shape[1]
-        slope = black_box_jacobian(black_box, jnp.where(valid[..., None], x_cf, x[:, None, :]).reshape(S * slots, m), n)
-        slope = slope.reshape(S, slots, n, m)
-        e0 = y_bb - r[:, None, :] - matvec(slope, x_cf - x[:, None, :])
-        curvature = leaf_curvature(slope.reshape(S * slots, n, m), wts.output).reshape(S, slots)
+    def linearised(self, sub, x_cf, y_bb, valid):
+        """The slots' problems with the black box's linearisation, and their curvature."""
+        S, slots, m = x_cf.shape
+        n = self.r.shape[1]
+        at = jnp.where(valid[..., None], x_cf, self.x[:, None, :]).reshape(S * slots, m)
+        slope = black_box_jacobian(self.options.black_box, at, n).reshape(S, slots, n, m)
+        e0 = y_bb - self.r[:, None, :] - matvec(slope, x_cf - self.x[:, None, :])
+        curvature = leaf_curvature(slope.reshape(S * slots, n, m), self.wts.output).reshape(S, slots)
         return sub._replace(coef=slope, e0=e0), curvature
 
-    def step(carry, sub, valid, problem, curvature, bounded, move):
+    def step(self, carry, sub, valid, problem, curvature, bounded, move):
         """Solve, then keep the new point where it misses the target by less or, missing it
         by as much, has a lower black-box J (and where ``move``)."""
+        options, wts = self.options, self.wts
         x_cf, y_bb, j_bb = carry
-        solve_one = leaf_solver(options, aim) if options.distance_only else functools.partial(
-            solve_leaf, opts=solver, contrast=contrast, output_bounded=bounded, sparse=sparse, feasibility=feasibility)
+        solve_one = leaf_solver(options, self.aim) if options.distance_only else functools.partial(
+            solve_leaf, opts=options.solver, contrast=options.contrast, output_bounded=bounded,
+            sparse=options.sparse, feasibility=options.feasibility)
         lanes = lambda a: a.reshape((-1,) + a.shape[2:])
         solve = vmap_clear_of_epilogue(solve_one, (0, None, 0))
         x_new = solve(jax.tree_util.tree_map(lanes, problem), wts, lanes(curvature)).reshape(x_cf.shape)
         # A point short of an unreachable band still counts where it misses by less.
         usable = move & valid & usable_points(problem._replace(e_lower=sub.e_lower, e_upper=sub.e_upper), x_new,
-                                              x[:, None, :], wts, options, aim)
+                                              self.x[:, None, :], wts, options, self.aim)
         x_new = jnp.where(usable[..., None], x_new, x_cf)
-        y_new = black_box_at(black_box, x_new, valid, x, n)
-        j_new = jnp.where(usable, black_box_objective(x_new, y_new, valid), jnp.inf)
-        miss_new, miss_old = miss(y_new), miss(y_bb)
+        y_new = black_box_at(options.black_box, x_new, valid, self.x, self.r.shape[1])
+        j_new = jnp.where(usable, self.objective(x_new, y_new, valid), jnp.inf)
+        miss_new, miss_old = self.miss(y_new), self.miss(y_bb)
         better = usable & ((miss_new < miss_old) | ((miss_new == miss_old) & (j_new < j_bb)))
         return (jnp.where(better[..., None], x_new, x_cf), jnp.where(better[..., None], y_new, y_bb),
                 jnp.where(better, j_new, j_bb)), better
 
+    def best_first(self, x_cf, leaf, valid, y_bb, j_bb, k):
+        """The k best slots per state: those meeting the requirement first, then by
+        black-box J."""
+        order = jnp.lexsort((j_bb, jnp.where(valid, self.miss(y_bb), jnp.inf)), axis=1)[:, :k]
+        pick = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
+        return pick(x_cf), pick(leaf), pick(valid), pick(y_bb)
+
+
+def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, options: ExplainOptions, rounds: int,
+            chunk: int):
+    """``rounds`` Gauss-Newton rounds of black-box correction (``correction_rounds``) of S
+    states' k counterfactuals in their leaf boxes, each round on the states that moved in
+    the one before (gathered into chunks of ``chunk`` rows): from an unmoved point the
+    round would solve the same problem again. x: (S, m), r: (S, n), x_cf: (S, k, m),
+    leaf, valid: (S, k), y_bb: (S, k, n) the black box at x_cf. Returns x_cf, leaf, valid,
+    y_bb, best first by the black-box objective (in the modes with a requirement, those
+    meeting it first)."""
+    ctx = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
+
+    def chunk_round(x, r, leaf, valid, z, y, j, _):
+        rounds = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
+        sub = rounds.leaf_problems(tree, leaf)
+        problem, curvature = rounds.linearised(sub, z, y, valid)
+        (z, y, j), better = rounds.step((z, y, j), sub, valid, problem, curvature, options.output_bounded, True)
+        return z, y, j, jnp.any(better, axis=1)
+
     def correction_round(carry, _):
-        problem, curvature = linearised(sub, *carry[:2], valid)
-        return step(carry, sub, valid, problem, curvature, output_bounded, True)[0], None
+        return map_selected_chunks(chunk_round, (x, r, leaf, valid), carry, carry[3], chunk), None
 
-    carry = (x_cf, y_bb, black_box_objective(x_cf, y_bb, valid))
-    carry, _ = jax.lax.scan(correction_round, carry, None, length=rounds)
-    if target_rounds:
-        # One more track per state, from the state itself: a counterfactual may sit where
-        # the black box cannot reach the target nearby, and the state is the other start.
-        first = valid[:, :1]
-        y_x = black_box_at(black_box, x[:, None, :], first, x, n)
-        carry = (jnp.concatenate([carry[0], x[:, None, :]], axis=1), jnp.concatenate([carry[1], y_x], axis=1),
-                 jnp.concatenate([carry[2], black_box_objective(x[:, None, :], y_x, first)], axis=1))
-        sub_all = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, a[:, :1]], axis=1), sub)
-        valid_all = jnp.concatenate([valid, first], axis=1)
-        leaf = jnp.concatenate([leaf, leaf[:, :1]], axis=1)
+    carry = (x_cf, y_bb, ctx.objective(x_cf, y_bb, valid), jnp.any(valid, axis=1))
+    (z, y, j, _), _ = jax.lax.scan(correction_round, carry, None, length=rounds)
+    return ctx.best_first(z, leaf, valid, y, j, x_cf.shape[1])
 
-        def target_round(state, _):
-            # Target mode: the band as output bounds (unless output bounds are given);
-            # change mode: the asked change. A trust region around each point over the
-            # whole input box in place of the leaf box.
-            # Skipped where every state has a point that meets its target.
-            carry, radius = state
-            missed = miss(carry[1]) > 0
-            missed = missed & jnp.all(missed[:, :k], axis=1, keepdims=True)  # nothing met yet
 
-            def run(_):
-                problem, curvature = linearised(sub_all, *carry[:2], valid_all)
-                reach = radius[..., None] / wts.feature
-                e_lower, e_upper = (problem.e_lower, problem.e_upper) if output_bounded or options.mode == "change" else (
-                    jnp.maximum(problem.e_lower, -band), jnp.minimum(problem.e_upper, band))
-                problem = tightened(problem._replace(lower=jnp.clip(carry[0] - reach, lo_in, hi_in),
-                                                      upper=jnp.clip(carry[0] + reach, lo_in, hi_in),
-                                                      e_lower=e_lower, e_upper=e_upper), feasibility)
-                new, better = step(carry, sub_all, valid_all, problem, curvature, True, missed)
-                return new, jnp.where(missed, jnp.where(better, 2.0 * radius, 0.5 * radius), radius)
+def _moving(miss, valid, k):
+    """The tracks (S, k + 1) a target round moves: those that miss, of states none of
+    whose k counterfactuals meets the requirement yet."""
+    missed = (miss > 0) | ~valid
+    return missed & jnp.all(missed[:, :k], axis=1, keepdims=True) & valid
 
-            return jax.lax.cond(jnp.any(missed & valid_all), run, lambda _: state, None), None
 
-        (carry, _), _ = jax.lax.scan(target_round, (carry, jnp.full((S, k + 1), TRUST_RADIUS)), None,
-                                     length=target_rounds)
-        valid = valid_all
-        # Points may have left their leaf.
-        leaf = jnp.where(valid, tree.apply(carry[0].reshape(-1, m)).reshape(S, k + 1), leaf)
-    x_cf, y_bb, j_bb = carry
-    order = jnp.lexsort((j_bb, jnp.where(valid, miss(y_bb), jnp.inf)), axis=1)[:, :k]
-    pick = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
-    return pick(x_cf), pick(leaf), pick(valid), pick(y_bb)
+def confirm(tree, x, r, y_ref, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, options: ExplainOptions,
+            rounds: int, chunk: int):
+    """``rounds`` trust-region rounds (``target_rounds``) on the states none of whose k
+    counterfactuals the black box confirms: each state's counterfactuals and one more
+    track from the state itself (a counterfactual may sit where the black box cannot
+    reach the requirement nearby; the state, with the black box's output there ``y_ref``,
+    is the other start). Each round runs on the states that still miss, gathered into
+    chunks of ``chunk`` rows, so the work follows how many miss. Arguments and result as
+    :func:`correct`, y_ref: (S, n)."""
+    S, k, m = x_cf.shape
+    ctx = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
+    first = valid[:, :1]
+    tracks = (jnp.concatenate([x_cf, x[:, None, :]], axis=1), jnp.concatenate([y_bb, y_ref[:, None, :]], axis=1))
+    tracks = tracks + (ctx.objective(*tracks, jnp.concatenate([valid, first], axis=1)),)
+    leaf_all, valid_all = jnp.concatenate([leaf, leaf[:, :1]], axis=1), jnp.concatenate([valid, first], axis=1)
+    selected = jnp.any(_moving(ctx.miss(y_bb), valid, k), axis=1)
+    band = 0.9 * options.target_tolerance * output_scale   # a margin for the linearisation's error
+
+    def chunk_round(x, r, leaf, valid, z, y, j, radius):
+        # Target mode: the band as output bounds (unless output bounds are given);
+        # change mode: the asked change. A trust region around each point over the whole
+        # input box in place of the leaf box.
+        rounds = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
+        sub = rounds.leaf_problems(tree, leaf)
+        moving = _moving(rounds.miss(y), valid, k)
+        problem, curvature = rounds.linearised(sub, z, y, valid)
+        lo_in = jnp.where(cons.immutable, x, cons.input_lower)[:, None, :]
+        hi_in = jnp.where(cons.immutable, x, cons.input_upper)[:, None, :]
+        reach = radius[..., None] / wts.feature
+        e_lower, e_upper = (problem.e_lower, problem.e_upper) if options.output_bounded or options.mode == "change" \
+            else (jnp.maximum(problem.e_lower, -band), jnp.minimum(problem.e_upper, band))
+        problem = tightened(problem._replace(lower=jnp.clip(z - reach, lo_in, hi_in),
+                                             upper=jnp.clip(z + reach, lo_in, hi_in),
+                                             e_lower=e_lower, e_upper=e_upper), options.feasibility)
+        (z, y, j), better = rounds.step((z, y, j), sub, valid, problem, curvature, True, moving)
+        return z, y, j, jnp.where(moving, jnp.where(better, 2.0 * radius, 0.5 * radius), radius)
+
+    def target_round(carry, _):
+        still = jnp.any(_moving(ctx.miss(carry[1]), valid_all, k), axis=1)
+        return map_selected_chunks(chunk_round, (x, r, leaf_all, valid_all), carry, still, chunk), None
+
+    carry, _ = jax.lax.scan(target_round, tracks + (jnp.full((S, k + 1), TRUST_RADIUS),), None, length=rounds)
+    z, y, j = carry[:3]
+    # Points may have left their leaf.
+    leaf_all = jnp.where(valid_all, tree.apply(z.reshape(-1, m)).reshape(S, k + 1), leaf_all)
+    best = ctx.best_first(z, leaf_all, valid_all, y, j, k)
+    # The other states keep what they had (their order included).
+    keep = lambda new, old: jnp.where(selected.reshape((S,) + (1,) * (old.ndim - 1)), new, old)
+    return tuple(keep(a, b) for a, b in zip(best, (x_cf, leaf, valid, y_bb)))
 
 
 def black_box_at(black_box, x_cf, use, x, n):

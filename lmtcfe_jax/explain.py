@@ -21,10 +21,10 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import MIN_ROWS, map_chunks, map_selected_chunks, pad_rows
+from lmtcfe_jax.batching import MIN_ROWS, map_chunks, pad_rows
 from lmtcfe_jax.branch_and_bound import branch_and_bound
 from lmtcfe_jax.compilation import jit
-from lmtcfe_jax.correction import TARGET_CHUNK, black_box_at, call_black_box, correct, requirement_miss
+from lmtcfe_jax.correction import CORRECTION_CHUNK, TARGET_CHUNK, black_box_at, call_black_box, confirm, correct, requirement_miss
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.minimal_change import change_margin
 from lmtcfe_jax.problem import Weights, in_support, objective_of_error, within_support
@@ -264,20 +264,13 @@ def _pipeline(tree, states, target, cons, feature_scale, output_scale, quadratic
     valid = jnp.isfinite(obj) & in_range[:, None]
     status = _status(valid, finite, in_range, any_feasible, options.mode)
     y_cf_bb = None if options.black_box is None else black_box_at(options.black_box, x_cf, valid, x, tree.num_outputs)
-    correction = functools.partial(correct, tree, cons=cons, wts=wts, output_scale=output_scale, options=options)
+    corrections = dict(cons=cons, wts=wts, output_scale=output_scale, options=options)
     if options.correction_rounds:
-        x_cf, leaf, valid, y_cf_bb = map_chunks(
-            functools.partial(correction, rounds=options.correction_rounds, target_rounds=0),
-            (x, r, x_cf, leaf, valid, y_cf_bb), options.state_chunk)
+        x_cf, leaf, valid, y_cf_bb = correct(tree, x, r, x_cf, leaf, valid, y_cf_bb, **corrections,
+                                             rounds=options.correction_rounds, chunk=CORRECTION_CHUNK)
     if options.target_rounds:
-        # Only the states with no explanation meeting the target (or showing the asked
-        # change), gathered into small
-        # chunks (a round is skipped in a chunk once all its targets are met).
-        met = requirement_miss(y_cf_bb, r, cons, options, output_scale) == 0
-        missed = jnp.any(valid, axis=1) & ~jnp.any(valid & met, axis=1)
-        x_cf, leaf, valid, y_cf_bb = map_selected_chunks(
-            functools.partial(correction, rounds=0, target_rounds=options.target_rounds),
-            (x, r), (x_cf, leaf, valid, y_cf_bb), missed, TARGET_CHUNK)
+        x_cf, leaf, valid, y_cf_bb = confirm(tree, x, r, y_ref, x_cf, leaf, valid, y_cf_bb, **corrections,
+                                             rounds=options.target_rounds, chunk=TARGET_CHUNK)
     return _explanation(tree, states, x, r, target, y_ref, state_leaf, x_cf, leaf, obj, valid, y_cf_bb,
                         status, cons, wts, feature_scale, output_scale, options)
 
