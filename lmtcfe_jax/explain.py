@@ -169,7 +169,8 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         keeps the new point only where ``objective_black_box`` falls: a Gauss-Newton
         correction of the surrogate's error where it matters. ``objective`` is then no
         longer the tree's optimum; the k explanations are ordered by
-        ``objective_black_box``.
+        ``objective_black_box``. A round after the first runs only on the states whose
+        point moved in the round before (the others would get the same point again).
       target_rounds: target or change mode with a black box: rounds, after the correction
         rounds, for the counterfactuals whose black box still misses the target
         (``target_met`` False) or does not show the asked change (``change_met`` False).
@@ -182,7 +183,7 @@ def explain(tree: FlatTree, states, *, mode: str = "contrast", target=None,
         explanations may share one). Throughout the correction, a point meeting the
         target is kept over one with a lower J; between two that miss, the nearer. Like
         Wachter et al.'s raising of the output weight, this trades J for validity.
-        Chunks whose targets are all met skip the round.
+        Each round runs only on the states still missing.
       state_chunk: states solved together (memory and straggler control); "auto": about
         2^20 / (leaves * m^2), a power of two in 32..256 (the bounds' work per chunk
         stays near cache size: 256 for the pendulum's tree, 32 for the docking vessel's);
