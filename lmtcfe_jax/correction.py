@@ -66,6 +66,10 @@ class _Rounds:
         self.x, self.r, self.cons, self.wts, self.output_scale, self.options = x, r, cons, wts, output_scale, options
         self.aim = _aim(cons)
 
+    def of_rows(self, x, r):
+        """The same rounds for other states x (B, m), r (B, n) (a chunk of them)."""
+        return _Rounds(x, r, cons=self.cons, wts=self.wts, output_scale=self.output_scale, options=self.options)
+
     def leaf_problems(self, tree, leaf):
         """The problems of the slots in their leaves (S, k), aimed past the requirement."""
         per_slot = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), self.aim, self.options),
@@ -136,7 +140,7 @@ def correct(tree, x, r, x_cf, leaf, valid, y_bb, *, cons, wts, output_scale, opt
     ctx = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
 
     def chunk_round(x, r, leaf, valid, z, y, j, _):
-        rounds = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
+        rounds = ctx.of_rows(x, r)
         sub = rounds.leaf_problems(tree, leaf)
         problem, curvature = rounds.linearised(sub, z, y, valid)
         (z, y, j), better = rounds.step((z, y, j), sub, valid, problem, curvature, options.output_bounded, True)
@@ -179,7 +183,7 @@ def confirm(tree, x, r, y_ref, x_cf, leaf, valid, y_bb, *, cons, wts, output_sca
         # Target mode: the band as output bounds (unless output bounds are given);
         # change mode: the asked change. A trust region around each point over the whole
         # input box in place of the leaf box.
-        rounds = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
+        rounds = ctx.of_rows(x, r)
         sub = rounds.leaf_problems(tree, leaf)
         moving = _moving(rounds.miss(y), valid, k)
         problem, curvature = rounds.linearised(sub, z, y, valid)
