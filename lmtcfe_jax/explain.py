@@ -256,7 +256,7 @@ def _pipeline(tree, states, target, cons, feature_scale, output_scale, quadratic
     y_ref, r, finite = _reference(tree, _solved_rows(tree, states, finite), target, finite, options)
     finite = finite & valid_problem(cons, feature_scale, output_scale)
     in_range = finite & rows_in_range(tree, states, r, y_ref, cons, feature_scale, output_scale, quadratic)
-    x, r = _solved_rows(tree, states, in_range), jnp.where(in_range[:, None], r, 0.0)
+    x, r = _searched_rows(tree, states, r, in_range)
     state_leaf = tree.apply(x)
     j_self = _objective_at_state(tree, x, r, state_leaf, wts, quadratic, options.contrast)
     search = functools.partial(branch_and_bound, tree, cons=cons, wts=wts,
@@ -280,6 +280,17 @@ def _solved_rows(tree, states, usable):
     """The states with the rows not ``usable`` (B,) replaced by the data centre (solved
     there, then reported by their status; no inf or NaN reaches the solver): (B, m)."""
     return jnp.where(usable[:, None], states, (tree.data_lower + tree.data_upper) / 2)
+
+
+def _searched_rows(tree, states, r, usable):
+    """The states and references the search reads: the rows not ``usable`` (B,) replaced
+    (:func:`_solved_rows`, r by 0), each branch of a ``lax.cond`` on whether every row is
+    usable (the usual case: the states themselves). Arrays of their own: XLA on CPU
+    otherwise fuses the per-state checks behind ``usable`` into every per-(state, leaf)
+    loop that reads x or r and repeats them for each leaf (the pendulum job's search 2.7x
+    slower; ``optimization_barrier`` does not stop it). (B, m), (B, n)."""
+    return jax.lax.cond(jnp.all(usable), lambda: (states, r),
+                        lambda: (_solved_rows(tree, states, usable), jnp.where(usable[:, None], r, 0.0)))
 
 
 def _reference(tree, x, target, finite, options):
