@@ -67,7 +67,7 @@ def map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
 
 def _map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
     B = selected.shape[0]
-    order = jnp.argsort(~selected, stable=True)                     # the selected rows first
+    back, order = _selected_first(selected)
     num = -(-B // chunk)
     pad = num * chunk - B
     gather = lambda a: pad_rows(a[order], pad).reshape((num, chunk) + a.shape[1:])
@@ -85,5 +85,15 @@ def _map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
         return i + 1, [jax.lax.dynamic_update_index_in_dim(a, b, i, 0) for a, b in zip(outs, new)]
 
     _, outs = jax.lax.while_loop(lambda state: state[0] < count, body, (jnp.int32(0), outs))
-    back = jnp.argsort(order)
     return tuple(a.reshape((num * chunk,) + a.shape[2:])[:B][back] for a in outs)
+
+
+def _selected_first(selected):
+    """The stable order that puts the ``selected`` rows (B,) first, as each row's place in
+    it and its inverse (the rows in order): (B,), (B,) int32. Counted with cumulative sums
+    and one scatter: XLA on CPU sorted 10,000 keys in about 0.5 ms, and the pendulum job's
+    rounds sorted twice each (the job 1.8x slower)."""
+    count = jnp.cumsum(selected.astype(jnp.int32))
+    place = jnp.where(selected, count - 1, count[-1] + jnp.arange(selected.shape[0], dtype=jnp.int32) - count)
+    return place, jnp.zeros_like(place).at[place].set(jnp.arange(selected.shape[0], dtype=jnp.int32),
+                                                       unique_indices=True)
