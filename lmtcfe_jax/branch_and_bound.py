@@ -15,7 +15,8 @@ from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distan
                                        solve_band, solve_band_lp, solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
-from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, feasible_box, feasible_box_offsets, leaf_problem,
+from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, box_offsets, feasible_box, feasible_box_offsets,
+                                input_boxes, leaf_problem,
                                 lower_bounds, matvec, objective, refined_lower_bound)
 from lmtcfe_jax.solve import output_bounds_met, solve_leaf, subset_enumeration
 
@@ -313,24 +314,27 @@ MOSTLY_SETTLED = 0.5
 
 
 def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
-    """Each state's exact optima D (closed-form modes, no L0) in :data:`NEAREST_LEAVES` of
-    its leaves that hold its k best: its nearest leaves by the cost of reaching their box
+    """Each state's exact optima D (closed-form modes, no L0) in :data:`NEAREST_LEAVES` (at
+    least k) of its leaves that hold its k best: its nearest leaves by the cost of reaching their box
     (with an output range that can meet the requirement), where the next nearest leaf's
     cost exceeds their k-th best D (no other leaf can then do better, nor tie); else the k
     best of every leaf. Leaves in index order (so ties go to the lower index, as over every
     leaf), with their D: (S, T) int32, (S, T)."""
-    d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
     L = tree.num_leaves
-    T = min(NEAREST_LEAVES, L)
+    T = min(max(NEAREST_LEAVES, k), L)
     if T == L or x.shape[1] < NEAREST_FIRST_FEATURES:
+        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
         optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
         return jnp.broadcast_to(jnp.arange(L, dtype=jnp.int32), optima.shape), optima
-    reach = _reach_costs(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
+    lower, upper = input_boxes(tree, cons)
+    reach = _reach_costs(tree, x, r, lower, upper, cons, wts, options)
     neg_reach, nearest = top_k(-reach, T + 1)
     leaves = jnp.sort(nearest[:, :T], axis=1)
-    take = lambda a: jnp.take_along_axis(a, leaves[None], axis=2)
-    optima = _leaf_optima(x, r, take(d_lower), take(d_upper), tree.coef[leaves], tree.intercept[leaves],
-                          jnp.take_along_axis(feasible, leaves, axis=1), cons, wts, options)
+    # The T leaves' offsets from their boxes, not gathered from every leaf's: those are
+    # never made (an (m, S, L) array, written and read again).
+    d_lower, d_upper, non_empty = box_offsets(lower[leaves], upper[leaves], x, cons)
+    optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef[leaves], tree.intercept[leaves],
+                          non_empty & tree.leaf_mask[leaves], cons, wts, options)
     kth_best = -top_k(-optima, k)[0][:, k - 1]
     settled = -neg_reach[:, T] > kth_best
 
@@ -344,7 +348,7 @@ def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
 
     # Where most states are unsettled, every leaf for all of them costs less than gathering.
     return jax.lax.cond(jnp.mean(settled) < MOSTLY_SETTLED,
-                        lambda: best_of_every_leaf(x, r, d_lower, d_upper, feasible),
+                        lambda: best_of_every_leaf(x, r, *feasible_box_offsets(tree, x, cons)),
                         lambda: map_selected_chunks(gathered, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK))
 
 
@@ -407,26 +411,49 @@ def _combined_band_cost(d_lower, d_upper, outputs, wts):
     return knapsack_costs(d_lower, d_upper, coef, e0, edge, jnp.inf, wts.feature)
 
 
-def _reach_costs(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options):
-    """Lower bounds on :func:`_leaf_optima` (same arguments, coef (K, n, m)): the weighted
-    distance to each leaf's box, +inf where the output's range over the box misses every
-    asked interval (with a relative slack of 1e-5 for round-off, so a bound is never
-    above its optimum): (S, K)."""
-    S, n = r.shape
-    m = d_lower.shape[0]
-    near = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
-    cost = sum_in_order(wts.feature[j] * jnp.abs(near[j]) for j in range(m))
+def _reach_costs(tree, x, r, lower, upper, cons, wts, options):
+    """Lower bounds on :func:`_leaf_optima` for S states x (S, m), r (S, n) over every
+    leaf, from the leaves' boxes within the input bounds (lower, upper (L, m)): the
+    weighted distance to each leaf's box, +inf where the box is empty (or misses an
+    immutable feature's value) or the leaf's output range over it misses every asked
+    interval, with a relative slack of 1e-5 of the terms' sizes for round-off, so a bound
+    is never above its optimum: (S, L).
+
+    The output ranges are the leaves' own (L, n), plus, where a feature is immutable, its
+    terms at each state: per (state, leaf) pair a few comparisons per asked interval, where
+    ranges measured from each state cost O(n m)."""
+    m = x.shape[1]
+    xt, lower_t, upper_t = x.T[:, :, None], lower.T[:, None, :], upper.T[:, None, :]   # (m, S, 1), (m, 1, L)
+    coef, intercept = tree.coef, tree.intercept                               # (L, n, m), (L, n)
+    mutable = ~cons.immutable
+    ends = (jnp.where(coef != 0, coef * lower[:, None, :], 0.0), jnp.where(coef != 0, coef * upper[:, None, :], 0.0))
+    own = lambda f: intercept + jnp.sum(jnp.where(mutable, f(*ends), 0.0), axis=-1)   # (L, n)
+    y_lo, y_hi = own(jnp.minimum), own(jnp.maximum)
+    size = jnp.abs(intercept) + jnp.sum(jnp.maximum(jnp.abs(ends[0]), jnp.abs(ends[1])), axis=-1)   # (L, n)
+    largest_x, coef_size = jnp.max(jnp.abs(x), axis=1)[:, None], jnp.sum(jnp.abs(coef), axis=-1)      # (S, 1), (L, n)
     out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]
-    reachable = jnp.zeros(feasible.shape, bool)
-    for i in range(n):
-        c = coef[:, i, :].T[:, None, :]                                        # (m, 1, K)
-        e0 = jnp.sum(coef[None, :, i, :] * x[:, None, :], axis=-1) + intercept[None, :, i] - r[:, None, i]
-        # c_j * d over the box, 0 where c_j = 0 (whatever the box's extent).
-        ends = [(jnp.where(c[j] != 0, c[j] * d_lower[j], 0.0), jnp.where(c[j] != 0, c[j] * d_upper[j], 0.0))
+
+    def costs(fixed_terms, fixed_ok):
+        # Made in each branch: XLA would otherwise write the (m, S, L) offsets out for the cond.
+        near = [jnp.where(cons.immutable[j], 0.0, jnp.clip(0.0, lower_t[j] - xt[j], upper_t[j] - xt[j]))
                 for j in range(m)]
-        e_lo = e0 + sum_in_order(jnp.minimum(a, b) for a, b in ends)
-        e_hi = e0 + sum_in_order(jnp.maximum(a, b) for a, b in ends)
-        slack = 1e-5 * (jnp.abs(e0) + sum_in_order(jnp.maximum(jnp.abs(a), jnp.abs(b)) for a, b in ends))
-        for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
-            reachable = reachable | (asked & (e_hi + slack >= lo) & (e_lo - slack <= hi) & (lo <= hi))
-    return jnp.where(feasible & reachable, cost, jnp.inf)
+        cost = sum_in_order(wts.feature[j] * jnp.abs(near[j]) for j in range(m))
+        reachable = jnp.zeros(cost.shape, bool)
+        for i in range(r.shape[1]):
+            fixed = fixed_terms(i)
+            e_lo = y_lo[None, :, i] + fixed - r[:, None, i]
+            e_hi = y_hi[None, :, i] + fixed - r[:, None, i]
+            slack = 1e-5 * (size[None, :, i] + jnp.abs(r[:, None, i]) + largest_x * coef_size[None, :, i])
+            for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
+                reachable = reachable | (asked & (e_hi + slack >= lo) & (e_lo - slack <= hi) & (lo <= hi))
+        feasible = jnp.all(lower <= upper, axis=1) & tree.leaf_mask
+        return jnp.where(feasible[None, :] & fixed_ok() & reachable, cost, jnp.inf)
+
+    def with_immutables():
+        fixed_terms = lambda i: sum_in_order(jnp.where(cons.immutable[j], coef[None, :, i, j] * xt[j], 0.0)
+                                             for j in range(m))
+        fixed_ok = lambda: jnp.all(mutable[:, None, None] | ((lower_t <= xt) & (xt <= upper_t)), axis=0)
+        return costs(fixed_terms, fixed_ok)
+
+    return jax.lax.cond(jnp.any(cons.immutable), with_immutables,
+                        lambda: costs(lambda i: 0.0, lambda: jnp.bool_(True)))

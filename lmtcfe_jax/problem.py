@@ -97,17 +97,31 @@ def feasible_box(tree: FlatTree, leaf: jax.Array, x: jax.Array, cons: Constraint
     return lower, upper, non_empty & tree.leaf_mask[leaf]
 
 
+def input_boxes(tree: FlatTree, cons: Constraints):
+    """Every leaf's closed box within the input bounds (before the immutables' checks):
+    lower, upper (L, m)."""
+    return (jnp.maximum(jnp.nextafter(tree.leaf_lower, jnp.inf), cons.input_lower),
+            jnp.minimum(tree.leaf_upper, cons.input_upper))
+
+
+def box_offsets(lower: jax.Array, upper: jax.Array, x: jax.Array, cons: Constraints):
+    """Boxes of :func:`input_boxes` (K of them, or K per state: (K, m) or (S, K, m)) as
+    offsets from the states x (S, m), features first, with the immutables' checks: d_lower,
+    d_upper (m, S, K) = box - x (0 in an immutable feature), non_empty (S, K)."""
+    lower, upper = jnp.moveaxis(lower, -1, 0), jnp.moveaxis(upper, -1, 0)
+    if lower.ndim == 2:
+        lower, upper = lower[:, None, :], upper[:, None, :]                                   # (m, 1, K)
+    xt = x.T[:, :, None]                                                                        # (m, S, 1)
+    fixed = cons.immutable[:, None, None]
+    non_empty = jnp.all(lower <= upper, axis=0) & jnp.all(~fixed | ((lower <= xt) & (xt <= upper)), axis=0)
+    return jnp.where(fixed, 0.0, lower - xt), jnp.where(fixed, 0.0, upper - xt), non_empty
+
+
 def feasible_box_offsets(tree: FlatTree, x: jax.Array, cons: Constraints):
     """:func:`feasible_box` of every leaf for S states, features first and as offsets from
     the state: d_lower, d_upper (m, S, L) = box − x, non_empty (S, L). The leaf boxes are
     cut once; only the offsets and the immutables' checks are per state."""
-    lower = jnp.maximum(jnp.nextafter(tree.leaf_lower, jnp.inf), cons.input_lower).T[:, None, :]   # (m, 1, L)
-    upper = jnp.minimum(tree.leaf_upper, cons.input_upper).T[:, None, :]
-    xt = x.T[:, :, None]                                                                        # (m, S, 1)
-    fixed = cons.immutable[:, None, None]
-    non_empty = jnp.all(lower <= upper, axis=0) & jnp.all(~fixed | ((lower <= xt) & (xt <= upper)), axis=0)
-    d_lower = jnp.where(fixed, 0.0, lower - xt)
-    d_upper = jnp.where(fixed, 0.0, upper - xt)
+    d_lower, d_upper, non_empty = box_offsets(*input_boxes(tree, cons), x, cons)
     return d_lower, d_upper, non_empty & tree.leaf_mask[None, :]
 
 

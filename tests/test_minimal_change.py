@@ -327,6 +327,26 @@ def test_nearest_leaves_first_equal_every_leaf(monkeypatch):
     jax.clear_caches()
 
 
+def test_nearest_leaves_first_with_immutables_and_more_explanations_than_nearest_leaves(monkeypatch):
+    """The nearest-first search takes at least k leaves (k above NEAREST_LEAVES) and its
+    bounds hold with immutable features: the same bits as every leaf's optima."""
+    states = np.random.default_rng(14).uniform(-1, 1, (100, 6)).astype(np.float32)
+    t = _tree(6, 2, 60, 14)
+    kwargs = dict(mode="change", min_change=0.3 * np.asarray(t.output_scale), immutable=[1, 4], num_explanations=3)
+    results = {}
+    for nearest in (10**6, 2):
+        monkeypatch.setattr(branch_and_bound, "NEAREST_LEAVES", nearest)
+        jax.clear_caches()   # the constants are read when explain() is traced
+        results[nearest] = explain(t, states, support="data", state_chunk=64, **kwargs)
+    assert np.mean(np.asarray(results[2].valid[:, 2])) > 0.5
+    np.testing.assert_array_equal(np.asarray(results[2].x_cf)[..., [1, 4]],
+                                  np.where(np.asarray(results[2].valid)[..., None], states[:, None, [1, 4]], np.nan))
+    for field in ("x_cf", "objective", "leaf", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(results[2], field)), np.asarray(getattr(results[10**6], field)),
+                                      err_msg=field)
+    jax.clear_caches()
+
+
 def test_change_mode_results_do_not_depend_on_the_batch():
     tree = _tree(3, 2, 16, 11)
     states = np.random.default_rng(11).uniform(tree.data_lower, tree.data_upper, (70, 3)).astype(np.float32)
