@@ -303,11 +303,12 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
 
 # Closed-form modes with at least NEAREST_FIRST_FEATURES features: each state's exact optima
 # are computed first in NEAREST_LEAVES leaves, its nearest by the cost of reaching their box;
-# the others only where one of them might beat those (on the shipped applications'
-# on-policy states 8 sufficed for 99.95% to 100%). With fewer features every leaf's optimum
-# costs about what its bound and the selection do.
+# the others only where one of them might beat those (8 settle every on-policy state of the
+# docking job, 4 settle 99.4%; 8 against 16: the docking search 20 -> 15 us per state, side
+# by side). With fewer features every leaf's optimum costs about what its bound and the
+# selection do.
 NEAREST_FIRST_FEATURES = 5
-NEAREST_LEAVES = 16
+NEAREST_LEAVES = 8
 # States whose nearest leaves do not settle them get every leaf's optimum, this many at a time.
 UNSETTLED_CHUNK = 64
 MOSTLY_SETTLED = 0.5
@@ -429,7 +430,8 @@ def _reach_costs(tree, x, r, lower, upper, cons, wts, options):
     ends = (jnp.where(coef != 0, coef * lower[:, None, :], 0.0), jnp.where(coef != 0, coef * upper[:, None, :], 0.0))
     own = lambda f: intercept + jnp.sum(jnp.where(mutable, f(*ends), 0.0), axis=-1)   # (L, n)
     y_lo, y_hi = own(jnp.minimum), own(jnp.maximum)
-    size = jnp.abs(intercept) + jnp.sum(jnp.maximum(jnp.abs(ends[0]), jnp.abs(ends[1])), axis=-1)   # (L, n)
+    size = jnp.abs(intercept) + jnp.sum(jnp.where(mutable, jnp.maximum(jnp.abs(ends[0]), jnp.abs(ends[1])), 0.0),
+                                        axis=-1)   # (L, n); the immutables' terms: largest_x * coef_size
     largest_x, coef_size = jnp.max(jnp.abs(x), axis=1)[:, None], jnp.sum(jnp.abs(coef), axis=-1)      # (S, 1), (L, n)
     out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]
 
