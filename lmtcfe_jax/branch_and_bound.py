@@ -339,18 +339,16 @@ def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
     kth_best = -top_k(-optima, k)[0][:, k - 1]
     settled = -neg_reach[:, T] > kth_best
 
-    def best_of_every_leaf(x, r, d_lower, d_upper, feasible):
+    def best_of_every_leaf(x, r, *_):
+        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
         all_optima = _leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts, options)
         best = jnp.sort(top_k(-all_optima, T)[1], axis=1)
         return best, jnp.take_along_axis(all_optima, best, axis=1)
 
-    def gathered(x, r, leaves, optima):
-        return best_of_every_leaf(x, r, *feasible_box_offsets(tree, x, cons))
-
     # Where most states are unsettled, every leaf for all of them costs less than gathering.
-    return jax.lax.cond(jnp.mean(settled) < MOSTLY_SETTLED,
-                        lambda: best_of_every_leaf(x, r, *feasible_box_offsets(tree, x, cons)),
-                        lambda: map_selected_chunks(gathered, (x, r), (leaves, optima), ~settled, UNSETTLED_CHUNK))
+    return jax.lax.cond(jnp.mean(settled) < MOSTLY_SETTLED, lambda: best_of_every_leaf(x, r),
+                        lambda: map_selected_chunks(best_of_every_leaf, (x, r), (leaves, optima), ~settled,
+                                                    UNSETTLED_CHUNK))
 
 
 def _asks(i, cons, options, out_lower, out_upper):
@@ -424,7 +422,6 @@ def _reach_costs(tree, x, r, lower, upper, cons, wts, options):
     terms at each state: per (state, leaf) pair a few comparisons per asked interval, where
     ranges measured from each state cost O(n m)."""
     m = x.shape[1]
-    xt, lower_t, upper_t = x.T[:, :, None], lower.T[:, None, :], upper.T[:, None, :]   # (m, S, 1), (m, 1, L)
     coef, intercept = tree.coef, tree.intercept                               # (L, n, m), (L, n)
     mutable = ~cons.immutable
     ends = (jnp.where(coef != 0, coef * lower[:, None, :], 0.0), jnp.where(coef != 0, coef * upper[:, None, :], 0.0))
@@ -435,11 +432,11 @@ def _reach_costs(tree, x, r, lower, upper, cons, wts, options):
     largest_x, coef_size = jnp.max(jnp.abs(x), axis=1)[:, None], jnp.sum(jnp.abs(coef), axis=-1)      # (S, 1), (L, n)
     out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]
 
-    def costs(fixed_terms, fixed_ok):
-        # Made in each branch: XLA would otherwise write the (m, S, L) offsets out for the cond.
-        near = [jnp.where(cons.immutable[j], 0.0, jnp.clip(0.0, lower_t[j] - xt[j], upper_t[j] - xt[j]))
-                for j in range(m)]
-        cost = sum_in_order(wts.feature[j] * jnp.abs(near[j]) for j in range(m))
+    def costs(fixed_terms):
+        # The offsets made in each branch: XLA would otherwise write the (m, S, L) arrays out
+        # for the cond.
+        d_lower, d_upper, non_empty = box_offsets(lower, upper, x, cons)
+        cost = sum_in_order(wts.feature[j] * jnp.abs(jnp.clip(0.0, d_lower[j], d_upper[j])) for j in range(m))
         reachable = jnp.zeros(cost.shape, bool)
         for i in range(r.shape[1]):
             fixed = fixed_terms(i)
@@ -448,14 +445,8 @@ def _reach_costs(tree, x, r, lower, upper, cons, wts, options):
             slack = 1e-5 * (size[None, :, i] + jnp.abs(r[:, None, i]) + largest_x * coef_size[None, :, i])
             for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
                 reachable = reachable | (asked & (e_hi + slack >= lo) & (e_lo - slack <= hi) & (lo <= hi))
-        feasible = jnp.all(lower <= upper, axis=1) & tree.leaf_mask
-        return jnp.where(feasible[None, :] & fixed_ok() & reachable, cost, jnp.inf)
+        return jnp.where(non_empty & tree.leaf_mask[None, :] & reachable, cost, jnp.inf)
 
-    def with_immutables():
-        fixed_terms = lambda i: sum_in_order(jnp.where(cons.immutable[j], coef[None, :, i, j] * xt[j], 0.0)
+    immutable_terms = lambda i: sum_in_order(jnp.where(cons.immutable[j], coef[None, :, i, j] * x[:, None, j], 0.0)
                                              for j in range(m))
-        fixed_ok = lambda: jnp.all(mutable[:, None, None] | ((lower_t <= xt) & (xt <= upper_t)), axis=0)
-        return costs(fixed_terms, fixed_ok)
-
-    return jax.lax.cond(jnp.any(cons.immutable), with_immutables,
-                        lambda: costs(lambda i: 0.0, lambda: jnp.bool_(True)))
+    return jax.lax.cond(jnp.any(cons.immutable), lambda: costs(immutable_terms), lambda: costs(lambda i: 0.0))
