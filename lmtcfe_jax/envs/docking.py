@@ -116,17 +116,19 @@ def _to_segment(px, py, ax, ay, bx, by):
 
 
 def _nearest_obstacle_kinds(corners, segments, eta):
-    """The candidates of :func:`nearest_obstacle` for poses η (P, 3), in four kinds: hull
-    corner i to segment j, corner i+1 to segment j, segment j's start and its end to hull
-    edge i (corner i → i+1). Each kind is (d, hx, hy, ox, oy, t), arrays (P, 4, S): the
-    distance (0 where edge i crosses segment j), the hull-side and the obstacle-side point,
-    and for the corner kinds the fraction along segment j of the obstacle-side point (None
-    for the others).
+    """The candidates of :func:`nearest_obstacle` for poses η (P, 3), in four kinds: for
+    every hull edge i (corner i → i+1) and segment j, corner i to segment j, corner i+1 to
+    segment j, segment j's start and its end to edge i. Each kind is (d, hx, hy, ox, oy, t),
+    arrays broadcasting to (P, 4, S): the distance (0 where edge i crosses segment j), the
+    hull-side and the obstacle-side point, and for the corner kinds the fraction along
+    segment j of the obstacle-side point (None for the others). Every use sums or takes the
+    least over all candidates, so the second kind is held at corner i (edge i-1's crossing
+    masks it): no float array is rolled or broadcast, which halves the cost on CPU.
 
     Poses first and the kinds kept apart, never stacked: XLA on CPU fuses each kind into
     its reductions over the trailing (edge, segment) axes, about 15x faster than arrays
-    (4, S, P) reduced over their leading axes. (One (P,) array per candidate is 4x faster
-    still, but its Jacobian program took minutes to compile.)"""
+    (4, S, P) reduced over their leading axes. (One (P,) array per candidate compiles for
+    20-45 s and is no faster.)"""
     x, y, psi = eta[:, 0, None], eta[:, 1, None], eta[:, 2, None]
     c, s = jnp.cos(psi), jnp.sin(psi)
     kx, ky = corners[None, :, 0], corners[None, :, 1]
@@ -135,16 +137,12 @@ def _nearest_obstacle_kinds(corners, segments, eta):
     ax, ay, bx, by = (segments[None, None, :, i, j] for i in (0, 1) for j in (0, 1))  # (1, 1, S)
     crossing = ((_cross(hx, hy, gx, gy, ax, ay) * _cross(hx, hy, gx, gy, bx, by) < 0)
                 & (_cross(ax, ay, bx, by, hx, hy) * _cross(ax, ay, bx, by, gx, gy) < 0))
-    shape = crossing.shape
     d1, o1x, o1y, t1 = _to_segment(hx, hy, ax, ay, bx, by)
-    d2, o2x, o2y, t2 = (jnp.roll(a, -1, 1) for a in (d1, o1x, o1y, t1))            # corner i+1
     d3, q3x, q3y, _ = _to_segment(ax, ay, hx, hy, gx, gy)
     d4, q4x, q4y, _ = _to_segment(bx, by, hx, hy, gx, gy)
-    full = lambda a: jnp.broadcast_to(a, shape)
-    kinds = ((d1, hx, hy, o1x, o1y, t1), (d2, gx, gy, o2x, o2y, t2),
-             (d3, q3x, q3y, ax, ay, None), (d4, q4x, q4y, bx, by, None))
-    return [(jnp.where(crossing, 0.0, d), full(px), full(py), full(ox), full(oy), t)
-            for d, px, py, ox, oy, t in kinds]
+    kinds = ((d1, crossing, hx, hy, o1x, o1y, t1), (d1, jnp.roll(crossing, 1, 1), hx, hy, o1x, o1y, t1),
+             (d3, crossing, q3x, q3y, ax, ay, None), (d4, crossing, q4x, q4y, bx, by, None))
+    return [(jnp.where(cross, 0.0, d), px, py, ox, oy, t) for d, cross, px, py, ox, oy, t in kinds]
 
 
 def _over_candidates(reduce, arrays):
