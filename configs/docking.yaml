@@ -101,7 +101,7 @@ explain:                     # `lmtcfe explain docking [--config configs/docking
   alpha: 1.0
   beta: 1.0
   sparsity: 0.0
-  correction_rounds: 4       # Gauss-Newton rounds on the black box in each counterfactual's leaf
+  correction_rounds: 2       # Gauss-Newton rounds on the black box in each counterfactual's leaf (3 and 4 change nothing measurable)
   target_rounds: auto        # trust-region rounds for counterfactuals the policy does not confirm (auto: 8 in change and target mode)
   seed: 0
   policy: null               # policy file; null: the shipped one

@@ -34,7 +34,7 @@ DOCKING_DEFAULTS = {
     "target_shift": 5.0, "target_tolerance": 0.1, "immutable_obstacle": False, "feasibility": "none",
     "output_bounds": None,
     "num_explanations": 1, "candidates": "all", "alpha": 1.0, "beta": 1.0, "sparsity": 0.0,
-    "correction_rounds": 4, "target_rounds": "auto", "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
+    "correction_rounds": 2, "target_rounds": "auto", "seed": 0, "policy": None, "surrogate": None, "examples": 3, "figure_states": 4,
     "out": "lmtcfe_out/docking_{view}_{mode}",
 }
 DOCKING_FILE_SECTIONS = ("seed", "env", "episode_length", "harbour", "network",
