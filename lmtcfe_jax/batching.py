@@ -66,34 +66,35 @@ def map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
 
 
 def _map_selected_chunks(fn, inputs, outputs, selected, chunk: int):
+    # Each chunk gathers its own rows and scatters its results back in place: the work
+    # follows the selected rows, with no gathering of the whole batch around the loop (in
+    # the docking job's late target rounds, 1-2% of the rows are selected).
     B = selected.shape[0]
-    back, order = _selected_first(selected)
     num = -(-B // chunk)
-    pad = num * chunk - B
-    gather = lambda a: pad_rows(a[order], pad).reshape((num, chunk) + a.shape[1:])
-    ins, outs, chosen = [gather(a) for a in inputs], [gather(a) for a in outputs], gather(selected)
+    # The rows selected first; past the batch's end, row B: gathers clip it to a real row
+    # (never a value a real row could not hold), scatters drop it.
+    rows = jnp.concatenate([_selected_first(selected), jnp.full(num * chunk - B, B, jnp.int32)])
     count = -(-jnp.sum(selected) // chunk)
 
     def body(state):
         i, outs = state
-        take = lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
-        old = [take(a) for a in outs]
-        new = fn(*[take(a) for a in ins], *old)
-        # The last chunk's other rows (unselected, or padding) keep what they had.
-        keep = take(chosen)
+        at = jax.lax.dynamic_slice_in_dim(rows, i * chunk, chunk)
+        old = [a.at[at].get(mode="clip") for a in outs]
+        new = fn(*[a.at[at].get(mode="clip") for a in inputs], *old)
+        # The last chunk's other rows (unselected) keep what they had.
+        keep = selected.at[at].get(mode="fill", fill_value=False)
         new = [jnp.where(keep.reshape(keep.shape + (1,) * (b.ndim - 1)), b, a) for a, b in zip(old, new)]
-        return i + 1, [jax.lax.dynamic_update_index_in_dim(a, b, i, 0) for a, b in zip(outs, new)]
+        return i + 1, [a.at[at].set(b, mode="drop") for a, b in zip(outs, new)]
 
-    _, outs = jax.lax.while_loop(lambda state: state[0] < count, body, (jnp.int32(0), outs))
-    return tuple(a.reshape((num * chunk,) + a.shape[2:])[:B][back] for a in outs)
+    _, outs = jax.lax.while_loop(lambda state: state[0] < count, body, (jnp.int32(0), list(outputs)))
+    return tuple(outs)
 
 
 def _selected_first(selected):
-    """The stable order that puts the ``selected`` rows (B,) first, as each row's place in
-    it and its inverse (the rows in order): (B,), (B,) int32. Counted with cumulative sums
-    and one scatter: XLA on CPU sorted 10,000 keys in about 0.5 ms, and the pendulum job's
-    rounds sorted twice each (the job 1.8x slower)."""
+    """The rows (B,) in the stable order that puts the ``selected`` ones first (int32).
+    Counted with cumulative sums and one scatter: XLA on CPU sorted 10,000 keys in about
+    0.5 ms, and the pendulum job's rounds sorted twice each (the job 1.8x slower)."""
     count = jnp.cumsum(selected.astype(jnp.int32))
     place = jnp.where(selected, count - 1, count[-1] + jnp.arange(selected.shape[0], dtype=jnp.int32) - count)
-    return place, jnp.zeros_like(place).at[place].set(jnp.arange(selected.shape[0], dtype=jnp.int32),
-                                                       unique_indices=True)
+    return jnp.zeros_like(place).at[place].set(jnp.arange(selected.shape[0], dtype=jnp.int32),
+                                               unique_indices=True)

@@ -1,5 +1,5 @@
 """The chunked maps of lmtcfe_jax.batching: the selected rows get fn, the others keep their
-outputs, in the order a stable sort would give."""
+outputs; the rows are taken in the order a stable sort would give."""
 
 from __future__ import annotations
 
@@ -12,11 +12,9 @@ from lmtcfe_jax.batching import _selected_first, map_selected_chunks
 
 @pytest.mark.parametrize("rows", [1, 7, 100, 1000])
 @pytest.mark.parametrize("share", [0.0, 0.1, 0.5, 1.0])
-def test_selected_first_is_the_stable_sort_and_its_inverse(rows, share):
+def test_selected_first_is_the_stable_sort(rows, share):
     selected = jnp.asarray(np.random.default_rng(rows).random(rows) < share)
-    place, order = _selected_first(selected)
-    np.testing.assert_array_equal(order, np.argsort(~np.asarray(selected), kind="stable"))
-    np.testing.assert_array_equal(place, np.argsort(np.asarray(order)))
+    np.testing.assert_array_equal(_selected_first(selected), np.argsort(~np.asarray(selected), kind="stable"))
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 16])
