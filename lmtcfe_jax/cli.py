@@ -58,6 +58,9 @@ _OPTIONS = ("states", "mode", "min_change", "support", "target", "view", "feasib
 # What a run writes into --out: one set, so a run removes the files of the set it does not
 # write (a figure of the previous run beside new results would belong to another run).
 OUTPUT_FILES = ("results.npz", "summary.json", "figure.png", "explanations.csv", "explanations.md")
+# Calls timed after the first: a 2-core machine shared with others runs one call up to 20%
+# slower or faster than the next, so states/s are the median call's.
+TIMED_CALLS = 3
 
 
 def load_config(path: str | None, defaults: dict, sections: tuple[str, ...] | None = None) -> dict:
@@ -251,8 +254,9 @@ def output_folder(template: str | None, config: dict) -> str | None:
 
 
 def _run(app, config: dict, progress: _Progress, out: str | None) -> int:
-    """The job of ``app``: prepare it, explain its states twice (the second call timed),
-    print the summary and write the outputs into the folder ``out`` (None: nowhere)."""
+    """The job of ``app``: prepare it, explain its states once (compiling) and then
+    :data:`TIMED_CALLS` times, timed (states/s of the median call), print the summary and
+    write the outputs into the folder ``out`` (None: nowhere)."""
     from lmtcfe_jax.explain import Status, explain
     from lmtcfe_jax.report import describe, format_summary, summarise
     import jax
@@ -273,16 +277,20 @@ def _run(app, config: dict, progress: _Progress, out: str | None) -> int:
     result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
     first_call = time.perf_counter() - start
     progress.done()
-    progress.stage("explain (timed second call)")
-    start = time.perf_counter()
-    result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
-    elapsed = time.perf_counter() - start
+    progress.stage(f"explain ({TIMED_CALLS} timed calls)")
+    timed = []
+    for _ in range(TIMED_CALLS):
+        start = time.perf_counter()
+        result = jax.block_until_ready(explain(job.tree, job.states, **kwargs))
+        timed.append(time.perf_counter() - start)
+    elapsed = float(np.median(timed))
     progress.done()
 
     summary = summarise(result, elapsed, first_call, feature_names=job.feature_names,
                         feature_units=job.feature_units, output_names=job.output_names,
                         output_units=job.output_units, feature_scale=np.asarray(job.tree.feature_scale))
-    summary = {"application": app.name, "mode": kwargs["mode"], "devices": devices, **summary}
+    summary = {"application": app.name, "mode": kwargs["mode"], "devices": devices, **summary,
+               "timed_calls_s": [round(t, 4) for t in timed]}
     if job.summary_extra is not None:
         summary.update(job.summary_extra(result))
     if job.fidelity is not None:

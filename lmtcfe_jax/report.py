@@ -92,8 +92,9 @@ def format_summary(summary: dict) -> str:
     rows = []
     if "first_call_s" in summary:
         rows.append(("first call (compile + run)", f"{summary['first_call_s']:.2f} s"))
-    rows.append(("explain (second call)", f"{summary['seconds']:.3f} s for {summary['states']:,} "
-                 f"states: {summary['states_per_s']:,.0f} states/s"))
+    timed = summary.get("timed_calls_s")
+    rows.append((f"explain (median of {len(timed)} timed calls)" if timed else "explain (second call)",
+                 f"{summary['seconds']:.3f} s for {summary['states']:,} states: {summary['states_per_s']:,.0f} states/s"))
     st = summary["status"]
     rows.append(("status", ", ".join(f"{k} {v}" for k, v in st.items())
                  + f" (not ok: {100 * summary['share_not_ok']:.2f}%)"))

@@ -28,6 +28,9 @@ def test_cli_main_job_runs_and_writes_results(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["states"] == 64 and sum(summary["status"].values()) == 64
     assert summary["application"] == "synthetic" and "states_per_s" in summary
+    # states/s are the median timed call's
+    assert len(summary["timed_calls_s"]) == 3 and "explain (median of 3 timed calls)" in printed
+    assert summary["seconds"] == pytest.approx(float(np.median(summary["timed_calls_s"])), abs=1e-4)
     with np.load(out / "results.npz", allow_pickle=False) as arrays:
         assert arrays["x_cf"].shape == (64, 1, 4)
 
