@@ -302,13 +302,13 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
 
 
 # Closed-form modes with at least NEAREST_FIRST_FEATURES features: each state's exact optima
-# are computed first in NEAREST_LEAVES leaves, its nearest by the cost of reaching their box;
-# the others only where one of them might beat those (8 settle every on-policy state of the
-# docking job, 4 settle 99.4%; 8 against 16: the docking search 20 -> 15 us per state, side
-# by side). With fewer features every leaf's optimum costs about what its bound and the
+# are computed first in NEAREST_LEAVES leaves, its nearest by :func:`_reach_costs`; the
+# others only where one of them might beat those (4 against 8, side by side: the docking
+# job's search 14.1 -> 10.8 us per state, docking-size uniform states 47.8k -> 47.5k
+# states/s). With fewer features every leaf's optimum costs about what its bound and the
 # selection do.
 NEAREST_FIRST_FEATURES = 5
-NEAREST_LEAVES = 8
+NEAREST_LEAVES = 4
 # States whose nearest leaves do not settle them get every leaf's optimum, this many at a time.
 UNSETTLED_CHUNK = 64
 MOSTLY_SETTLED = 0.5
@@ -316,9 +316,8 @@ MOSTLY_SETTLED = 0.5
 
 def nearest_leaf_optima(tree, x, r, k, cons, wts, options):
     """Each state's exact optima D (closed-form modes, no L0) in :data:`NEAREST_LEAVES` (at
-    least k) of its leaves that hold its k best: its nearest leaves by the cost of reaching their box
-    (with an output range that can meet the requirement), where the next nearest leaf's
-    cost exceeds their k-th best D (no other leaf can then do better, nor tie); else the k
+    least k) of its leaves that hold its k best: its nearest leaves by :func:`_reach_costs`,
+    where the next nearest leaf's bound exceeds their k-th best D (no other leaf can then do better, nor tie); else the k
     best of every leaf. Leaves in index order (so ties go to the lower index, as over every
     leaf), with their D: (S, T) int32, (S, T)."""
     L = tree.num_leaves
@@ -413,40 +412,35 @@ def _combined_band_cost(d_lower, d_upper, outputs, wts):
 def _reach_costs(tree, x, r, lower, upper, cons, wts, options):
     """Lower bounds on :func:`_leaf_optima` for S states x (S, m), r (S, n) over every
     leaf, from the leaves' boxes within the input bounds (lower, upper (L, m)): the
-    weighted distance to each leaf's box, +inf where the box is empty (or misses an
-    immutable feature's value) or the leaf's output range over it misses every asked
-    interval, with a relative slack of 1e-5 of the terms' sizes for round-off, so a bound
-    is never above its optimum: (S, L).
+    weighted distance to the box point p nearest the state, plus, where the output error
+    at p falls short of every asked interval, the least shortfall at the leaf's lowest
+    price (a unit of output i costs at least min_j w_j / |c_ij| over the mutable features,
+    whatever the box's room); +inf where the box is empty (or misses an immutable
+    feature's value). Slacks for round-off (1e-5 of the terms' sizes) keep a bound from
+    ever exceeding its optimum: (S, L).
 
-    The output ranges are the leaves' own (L, n), plus, where a feature is immutable, its
-    terms at each state: per (state, leaf) pair a few comparisons per asked interval, where
-    ranges measured from each state cost O(n m)."""
+    O(n m) per (state, leaf) pair. At docking size (uniform states, throughput.py's) its 4
+    nearest leaves settle 90% of the states and 8 settle 98.9%, where the distance alone
+    (with the output ranges' reach) settled 0% and 0.2%."""
     m = x.shape[1]
     coef, intercept = tree.coef, tree.intercept                               # (L, n, m), (L, n)
-    mutable = ~cons.immutable
-    ends = (jnp.where(coef != 0, coef * lower[:, None, :], 0.0), jnp.where(coef != 0, coef * upper[:, None, :], 0.0))
-    own = lambda f: intercept + jnp.sum(jnp.where(mutable, f(*ends), 0.0), axis=-1)   # (L, n)
-    y_lo, y_hi = own(jnp.minimum), own(jnp.maximum)
-    size = jnp.abs(intercept) + jnp.sum(jnp.where(mutable, jnp.maximum(jnp.abs(ends[0]), jnp.abs(ends[1])), 0.0),
-                                        axis=-1)   # (L, n); the immutables' terms: largest_x * coef_size
-    largest_x, coef_size = jnp.max(jnp.abs(x), axis=1)[:, None], jnp.sum(jnp.abs(coef), axis=-1)      # (S, 1), (L, n)
+    moves = ~cons.immutable & (coef != 0)
+    lowest_price = jnp.min(jnp.where(moves, wts.feature / jnp.where(moves, jnp.abs(coef), 1.0), jnp.inf), axis=-1)
+    coef_size = jnp.sum(jnp.abs(coef), axis=-1)                               # (L, n)
     out_lower, out_upper = (cons.output_lower - r)[:, None, :], (cons.output_upper - r)[:, None, :]
-
-    def costs(fixed_terms):
-        # The offsets made in each branch: XLA would otherwise write the (m, S, L) arrays out
-        # for the cond.
-        d_lower, d_upper, non_empty = box_offsets(lower, upper, x, cons)
-        cost = sum_in_order(wts.feature[j] * jnp.abs(jnp.clip(0.0, d_lower[j], d_upper[j])) for j in range(m))
-        reachable = jnp.zeros(cost.shape, bool)
-        for i in range(r.shape[1]):
-            fixed = fixed_terms(i)
-            e_lo = y_lo[None, :, i] + fixed - r[:, None, i]
-            e_hi = y_hi[None, :, i] + fixed - r[:, None, i]
-            slack = 1e-5 * (size[None, :, i] + jnp.abs(r[:, None, i]) + largest_x * coef_size[None, :, i])
-            for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
-                reachable = reachable | (asked & (e_hi + slack >= lo) & (e_lo - slack <= hi) & (lo <= hi))
-        return jnp.where(non_empty & tree.leaf_mask[None, :] & reachable, cost, jnp.inf)
-
-    immutable_terms = lambda i: sum_in_order(jnp.where(cons.immutable[j], coef[None, :, i, j] * x[:, None, j], 0.0)
-                                             for j in range(m))
-    return jax.lax.cond(jnp.any(cons.immutable), lambda: costs(immutable_terms), lambda: costs(lambda i: 0.0))
+    d_lower, d_upper, non_empty = box_offsets(lower, upper, x, cons)
+    near = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
+    cost = sum_in_order(wts.feature[j] * jnp.abs(near[j]) for j in range(m))
+    point = [x[:, None, j] + near[j] for j in range(m)]
+    largest_point = functools.reduce(jnp.maximum, [jnp.abs(p) for p in point])
+    shortfall_cost = jnp.full(cost.shape, jnp.inf)
+    for i in range(r.shape[1]):
+        e_near = sum_in_order(coef[None, :, i, j] * point[j] for j in range(m)) + intercept[None, :, i] - r[:, None, i]
+        slack = 1e-5 * (jnp.abs(intercept[None, :, i]) + jnp.abs(r[:, None, i]) + largest_point * coef_size[None, :, i])
+        for lo, hi, asked in _asks(i, cons, options, out_lower, out_upper):
+            shortfall = jnp.maximum(jnp.maximum(lo - (e_near + slack), (e_near - slack) - hi), 0.0)
+            price = jnp.where(shortfall > 0, shortfall * lowest_price[None, :, i], 0.0)
+            shortfall_cost = jnp.minimum(shortfall_cost, jnp.where(asked & (lo <= hi), price, jnp.inf))
+    # A shortfall's bound shrunk by a relative 1e-5: its optimum sums other rounded terms.
+    bound = jnp.where(shortfall_cost > 0, (cost + shortfall_cost) * (1 - 1e-5), cost)
+    return jnp.where(non_empty & tree.leaf_mask[None, :], bound, jnp.inf)

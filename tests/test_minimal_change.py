@@ -3,6 +3,7 @@ against an independent reference: every leaf's LP/MILP solved by scipy's HiGHS i
 float64, the best over the leaves; plus the properties every explanation must have."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import Bounds, LinearConstraint, milp
@@ -373,3 +374,49 @@ def test_target_rounds_leave_the_other_states_of_their_chunk_alone():
     after = explain(tree, states, target=target, **kwargs)
     for name in ("x_cf", "leaf", "status", "target_met"):
         np.testing.assert_array_equal(np.asarray(getattr(after, name))[40:], np.asarray(getattr(alone, name)))
+
+
+@pytest.mark.parametrize("case", ["change", "change_immutable", "band_output_bounds"])
+def test_nearest_first_bound_never_exceeds_a_leafs_optimum(case):
+    """The nearest-first order's bound (box distance plus the shortfall at the box's
+    nearest point at the leaf's lowest price) is a lower bound on every leaf's exact
+    optimum, +inf only where the optimum is, and tight enough that each state's 4 nearest
+    leaves by it mostly hold its best leaf."""
+    from lmtcfe_jax.explain import explain as explain_fn
+    from lmtcfe_jax.problem import Weights, feasible_box_offsets, input_boxes, within_support
+    from lmtcfe_jax.validation import checked_inputs
+    import inspect
+    n = 1 if case == "band_output_bounds" else 3
+    tree = _tree(8, n, 120, 21)
+    states = np.random.default_rng(21).uniform(-1, 1, (300, 8)).astype(np.float32)
+    kwargs = dict(mode="change", min_change=0.3 * np.asarray(tree.output_scale))
+    if case == "change_immutable":
+        kwargs["immutable"] = [2, 5]
+    if case == "band_output_bounds":
+        y = np.asarray(tree.predict(states[::-1]))[:, 0]
+        kwargs = dict(mode="target", target_band=True, target=y[:, None], target_tolerance=0.3,
+                      output_bounds=(np.quantile(y, 0.2), np.inf))
+    defaults = {k: v.default for k, v in inspect.signature(explain_fn).parameters.items()
+                if v.default is not inspect.Parameter.empty}
+    defaults.update(kwargs, support="data")
+    defaults.pop("devices", None)
+    (tree, x, target, cons, feature_scale, output_scale, weights, sparsity), options = checked_inputs(
+        tree, states, **defaults)
+    wts = Weights.of_scales(feature_scale, output_scale, weights, sparsity)
+    tree = within_support(tree, options.support_margin * feature_scale, options.min_support)
+    x = jnp.asarray(x)
+    r = tree.predict(x) if options.mode == "change" else jnp.asarray(target)
+    bound = np.asarray(branch_and_bound._reach_costs(tree, x, r, *input_boxes(tree, cons), cons, wts, options))
+    d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
+    optima = np.asarray(branch_and_bound._leaf_optima(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible,
+                                                      cons, wts, options))
+    assert np.isfinite(optima).mean() > 0.2
+    assert np.all(np.isfinite(bound) | ~np.isfinite(optima))
+    assert np.all(bound <= optima)
+    near = np.clip(0.0, np.asarray(d_lower), np.asarray(d_upper))
+    distance = np.where(np.asarray(feasible), np.einsum("j,jsl->sl", np.asarray(wts.feature), np.abs(near)), np.inf)
+    solvable = np.isfinite(optima.min(axis=1))
+    best = np.argmin(optima, axis=1)
+    held = lambda order: np.mean(np.any(np.argsort(order, axis=1, kind="stable")[solvable, :4] == best[solvable, None],
+                                        axis=1))
+    assert held(bound) >= max(0.75, min(held(distance) + 0.1, 1.0))
