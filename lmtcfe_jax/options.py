@@ -77,10 +77,12 @@ class ExplainOptions:
                 and self.feasibility is None)
 
 
-# Where every leaf's bound is its optimum (no search), ``state_chunk="auto"`` explains up
-# to this many states in one piece: XLA on CPU ran the same work 4-6x slower inside the
-# chunk loop (measured in docs/performance.md), and without a search there are no
-# stragglers to bound; about 35 KB per state at docking size.
+# Where every leaf's bound is its optimum (no search), and for the hard band without L0,
+# ``state_chunk="auto"`` explains up to this many states in one piece: XLA on CPU ran the
+# same work 4-6x slower inside the chunk loop (measured in docs/performance.md); without a
+# search there are no stragglers to bound, and the band's stragglers cost less than the
+# loop (docking size, 8,192 states: 4,241 states/s in chunks of 32, 3,834 of 1,024, 6,634
+# in one piece); about 35 KB per state at docking size (the band: ~100 KB).
 UNLOOPED_STATES = 16384
 
 

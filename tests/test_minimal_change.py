@@ -382,10 +382,7 @@ def test_nearest_first_bound_never_exceeds_a_leafs_optimum(case):
     nearest point at the leaf's lowest price) is a lower bound on every leaf's exact
     optimum, +inf only where the optimum is, and tight enough that each state's 4 nearest
     leaves by it mostly hold its best leaf."""
-    from lmtcfe_jax.explain import explain as explain_fn
     from lmtcfe_jax.problem import Weights, feasible_box_offsets, input_boxes, within_support
-    from lmtcfe_jax.validation import checked_inputs
-    import inspect
     n = 1 if case == "band_output_bounds" else 3
     tree = _tree(8, n, 120, 21)
     states = np.random.default_rng(21).uniform(-1, 1, (300, 8)).astype(np.float32)
@@ -396,12 +393,8 @@ def test_nearest_first_bound_never_exceeds_a_leafs_optimum(case):
         y = np.asarray(tree.predict(states[::-1]))[:, 0]
         kwargs = dict(mode="target", target_band=True, target=y[:, None], target_tolerance=0.3,
                       output_bounds=(np.quantile(y, 0.2), np.inf))
-    defaults = {k: v.default for k, v in inspect.signature(explain_fn).parameters.items()
-                if v.default is not inspect.Parameter.empty}
-    defaults.update(kwargs, support="data")
-    defaults.pop("devices", None)
-    (tree, x, target, cons, feature_scale, output_scale, weights, sparsity), options = checked_inputs(
-        tree, states, **defaults)
+    (tree, x, target, cons, feature_scale, output_scale, weights, sparsity), options = _checked(
+        tree, states, support="data", **kwargs)
     wts = Weights.of_scales(feature_scale, output_scale, weights, sparsity)
     tree = within_support(tree, options.support_margin * feature_scale, options.min_support)
     x = jnp.asarray(x)
@@ -420,3 +413,28 @@ def test_nearest_first_bound_never_exceeds_a_leafs_optimum(case):
     held = lambda order: np.mean(np.any(np.argsort(order, axis=1, kind="stable")[solvable, :4] == best[solvable, None],
                                         axis=1))
     assert held(bound) >= max(0.75, min(held(distance) + 0.1, 1.0))
+
+
+def _checked(tree, states, **kwargs):
+    """explain()'s checked inputs and options for these arguments (its defaults elsewhere)."""
+    import inspect
+
+    from lmtcfe_jax.validation import checked_inputs
+    defaults = {k: v.default for k, v in inspect.signature(explain).parameters.items()
+                if v.default is not inspect.Parameter.empty}
+    defaults.update(kwargs)
+    defaults.pop("devices", None)
+    return checked_inputs(tree, states, **defaults)
+
+
+def test_the_band_without_l0_explains_its_states_in_one_piece():
+    """state_chunk="auto": the hard band without L0 runs unlooped (XLA ran it 1.3-1.8x
+    slower in the chunk loop), as the exact-bound modes do; with L0 it keeps its chunks."""
+    from lmtcfe_jax.options import UNLOOPED_STATES, auto_state_chunk
+    tree = _tree(4, 2, 30, 22)
+    states = np.random.default_rng(22).uniform(-1, 1, (3000, 4)).astype(np.float32)
+    band = dict(mode="target", target_band=True, target=np.asarray(tree.predict(states[:1]))[0])
+    assert _checked(tree, states, **band)[1].state_chunk == min(3000, UNLOOPED_STATES)
+    assert _checked(tree, states, sparsity=0.1, **band)[1].state_chunk == auto_state_chunk(tree.num_leaves, 4)
+    assert _checked(tree, states, mode="target", target=band["target"])[1].state_chunk == auto_state_chunk(
+        tree.num_leaves, 4)
