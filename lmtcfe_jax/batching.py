@@ -32,7 +32,12 @@ def vmap_clear_of_epilogue(fn, in_axes):
     """``jax.vmap(fn, in_axes)`` (each argument mapped along axis 0, or None), run with the
     mapped arguments padded (copies of the last lane) so that every real lane sits before
     the last EPILOGUE_LANES; the outputs cut back to the lanes."""
-    mapped = jax.vmap(fn, in_axes)
+    return clear_of_epilogue(jax.vmap(fn, in_axes), in_axes)
+
+
+def clear_of_epilogue(mapped, in_axes):
+    """A function ``mapped`` of lanes along axis 0 of the arguments marked 0 in ``in_axes``,
+    run as :func:`vmap_clear_of_epilogue` runs its vmap."""
 
     def run(*args):
         lanes = next(jax.tree_util.tree_leaves(a)[0].shape[0] for a, axis in zip(args, in_axes) if axis == 0)

@@ -9,10 +9,10 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import map_selected_chunks, vmap_clear_of_epilogue
+from lmtcfe_jax.batching import clear_of_epilogue, map_selected_chunks, vmap_clear_of_epilogue
 from lmtcfe_jax.compilation import sum_in_order
 from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
-                                       solve_band, solve_band_lp, solve_change)
+                                       solve_band, solve_band_lp, solve_band_lps, solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, box_offsets, feasible_box, feasible_box_offsets,
@@ -66,7 +66,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     S, m = x.shape
     k = num_explanations
     problem = jax.vmap(lambda *a: requirement_problem(leaf_problem(*a), cons, options), (None, 0, 0, 0, None))
-    solve = vmap_clear_of_epilogue(leaf_solver(options, cons), (0, None, 0))
+    solve = clear_of_epilogue(lanes_leaf_solver(options, cons), (0, None, 0))
     objectives = jax.vmap(objective, (0, 0, None))
     if options.distance_only and options.uses_exact_bounds(r.shape[1], m) and num_candidates == tree.num_leaves:
         cand, bound = nearest_leaf_optima(tree, x, r, k, cons, wts, options)
@@ -251,6 +251,14 @@ def closed_form_solver(options: ExplainOptions, cons: Constraints):
     if options.target_band and cons.output_lower.shape[0] == 1:
         return lambda sub, wts: solve_band(sub, wts, options.sparse)
     return None
+
+
+def lanes_leaf_solver(options: ExplainOptions, cons: Constraints):
+    """:func:`leaf_solver` over lanes: solve(sub, wts, curvature) with sub and curvature
+    (P, ...) -> (P, m); the hard band's LP (no L0) worked lanes last."""
+    if options.target_band and not options.sparse and closed_form_solver(options, cons) is None:
+        return lambda sub, wts, curvature: solve_band_lps(sub, wts)[0]
+    return jax.vmap(leaf_solver(options, cons), (0, None, 0))
 
 
 def leaf_solver(options: ExplainOptions, cons: Constraints):

@@ -34,8 +34,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lmtcfe_jax.batching import map_selected_chunks
 from lmtcfe_jax.compilation import ordered_sum, sum_in_order
-from lmtcfe_jax.problem import LeafProblem, Weights, matvec
+from lmtcfe_jax.problem import LeafProblem, Weights
 
 MAX_SUBSET_DIM = 10   # with L0: 2^m supports enumerated per leaf problem
 
@@ -178,11 +179,27 @@ def distance_lower_bounds(x, lower, upper, coef, intercept, r, feasible, wts: We
 BAND_LP_TOLERANCE = 1e-6
 BAND_LP_PIVOT_TOLERANCE = 1e-7
 BAND_LP_PIVOTS_PER_VARIABLE = 4   # the cap on pivots: this many per feature and output
+# From this many lanes on, every lane takes BAND_LP_FIRST_PIVOTS pivots, then the lanes still
+# running go on in chunks of 1 / BAND_LP_STRAGGLER_SHARE of the lanes.
+BAND_LP_COMPACTED_LANES = 256
+BAND_LP_FIRST_PIVOTS = 8
+BAND_LP_STRAGGLER_SHARE = 4
 
 
 def solve_band_lp(p: LeafProblem, wts: Weights):
     """The hard band with several outputs in one leaf, exactly (unbatched): the nearest x'
-    of the box (weighted L1, no L0) with ``e_lower <= e0 + C (x' - x) <= e_upper``.
+    of the box (weighted L1, no L0) with ``e_lower <= e0 + C (x' - x) <= e_upper``: x' (m,)
+    and its D (), +inf where none meets the band. See :func:`solve_band_lps`."""
+    x_new, cost = solve_band_lps(jax.tree_util.tree_map(lambda a: a[None], p), wts)
+    return x_new[0], cost[0]
+
+
+def solve_band_lps(p: LeafProblem, wts: Weights):
+    """:func:`solve_band_lp` for P leaf problems at once (each field with a leading (P,)
+    axis), worked lanes last: every pivot is elementwise arithmetic over the lanes, the
+    rows and columns picked by one-hot selections, with no gathers or scatters (vmapping
+    the one-lane pivot ran as small gathers and scatters per lane, 260 ns per lane-pivot at
+    docking size).
 
     A bounded dual simplex with one row per output: from the box point nearest x (d0, the
     cheapest point, so every move's reduced cost w_j >= 0: dual feasible), the variables
@@ -190,64 +207,113 @@ def solve_band_lp(p: LeafProblem, wts: Weights):
     outputs' errors s = e(d0) + C (p - q) (bounded by the band), the basis starts as the
     errors and each pivot brings the most violated error (in output scales) to its band's
     edge by the move with the least reduced cost per unit of it. A row that no move can
-    fix means no point of the box meets the band. Returns x' (m,) and its D (), +inf where
+    fix means no point of the box meets the band. Returns x' (P, m) and D (P,), +inf where
     none meets the band or the pivots ran out (a cap of BAND_LP_PIVOTS_PER_VARIABLE * (n + m))."""
-    n, m = p.coef.shape
+    lanes_last = lambda a: jnp.moveaxis(a, 0, -1)
+    x, lower, upper = lanes_last(p.x), lanes_last(p.lower), lanes_last(p.upper)           # (m, P)
+    coef = jnp.moveaxis(p.coef, 0, -1)                                                  # (n, m, P)
+    e0, e_lower, e_upper = lanes_last(p.e0), lanes_last(p.e_lower), lanes_last(p.e_upper)  # (n, P)
+    n, m, P = coef.shape
     N = 2 * m + n
-    d_lower, d_upper = p.lower - p.x, p.upper - p.x
+    d_lower, d_upper = lower - x, upper - x
     d0 = jnp.clip(0.0, d_lower, d_upper)
-    lower = jnp.concatenate([jnp.zeros(2 * m), p.e_lower])
-    upper = jnp.concatenate([d_upper - d0, d0 - d_lower, p.e_upper])
-    scale = jnp.concatenate([1 / wts.feature, 1 / wts.feature, 1 / jnp.sqrt(wts.output)])
-    movable = upper > lower
+    low = jnp.concatenate([jnp.zeros((2 * m, P)), e_lower])                             # (N, P)
+    high = jnp.concatenate([d_upper - d0, d0 - d_lower, e_upper])
+    scale = jnp.concatenate([1 / wts.feature, 1 / wts.feature, 1 / jnp.sqrt(wts.output)])[:, None]
+    movable = high > low
     # B^-1 A with the basis B = -I of the errors' columns in C p - C q - s = -e(d0).
-    start = (jnp.concatenate([-p.coef, p.coef, jnp.eye(n)], axis=1),
-             jnp.concatenate([jnp.zeros(2 * m), p.e0 + matvec(p.coef, d0)]),
-             jnp.arange(2 * m, N), jnp.zeros(N, bool),
-             jnp.concatenate([wts.feature, wts.feature, jnp.zeros(n)]),
-             jnp.int32(0), jnp.bool_(False), jnp.bool_(False))
+    identity = jnp.broadcast_to(jnp.eye(n)[:, :, None], (n, n, P))
+    e_near = e0 + sum_in_order(coef[:, j] * d0[j] for j in range(m))
+    start = (jnp.concatenate([-coef, coef, identity], axis=1), jnp.concatenate([jnp.zeros((2 * m, P)), e_near]),
+             jnp.broadcast_to(jnp.arange(2 * m, N)[:, None], (n, P)), jnp.zeros((N, P), bool),
+             jnp.broadcast_to(jnp.concatenate([wts.feature, wts.feature, jnp.zeros(n)])[:, None], (N, P)),
+             jnp.zeros(P, jnp.int32), jnp.zeros(P, bool), jnp.zeros(P, bool))
+    columns = jnp.arange(N)[:, None, None]                                              # (N, 1, 1)
 
-    def violations(state):
-        value, basis = state[1], state[2]
-        below = (lower[basis] - value[basis]) / scale[basis]
-        above = (value[basis] - upper[basis]) / scale[basis]
-        return below, above
+    def first_of(hits):
+        """The first True along axis 0 of hits (K, P), one-hot; a one-operand reduction
+        (an argmin's two-operand reduction ran 4x slower here)."""
+        index = jnp.arange(hits.shape[0])[:, None]
+        return index == jnp.min(jnp.where(hits, index, hits.shape[0] - 1), axis=0)
 
-    def running(state):
-        return ~state[6] & ~state[7] & (state[5] < BAND_LP_PIVOTS_PER_VARIABLE * (n + m))
+    def pick(a, one_hot, axis):
+        """The entry of a that one_hot marks along axis (exactly: one term)."""
+        return jnp.sum(jnp.where(one_hot, a, 0.0), axis=axis)
 
-    def pivot(state):
-        tableau, value, basis, at_upper, reduced, count, _, _ = state
-        below, above = violations(state)
-        worst = jnp.maximum(below, above)
-        r = jnp.argmax(worst)
-        optimal = worst[r] <= BAND_LP_TOLERANCE
-        rising = below[r] >= above[r]
-        row = tableau[r]
-        basic = jnp.zeros(N, bool).at[basis].set(True)
-        alpha = jnp.where(rising, -row, row)   # > 0: raising that variable moves the row's way
-        big = BAND_LP_PIVOT_TOLERANCE * jnp.max(jnp.abs(row))
-        eligible = movable & ~basic & jnp.where(at_upper, alpha < -big, alpha > big)
-        ratio = jnp.where(eligible, jnp.abs(reduced) / jnp.where(eligible, jnp.abs(alpha), 1.0), jnp.inf)
-        j = jnp.argmin(ratio)
-        infeasible = ~optimal & ~jnp.isfinite(ratio[j])
-        k = basis[r]
-        edge = jnp.where(rising, lower[k], upper[k])
-        step = (value[k] - edge) / row[j]
-        column = tableau[:, j]
-        new_value = value.at[basis].add(-column * step).at[j].add(step).at[k].set(edge)
-        new_row = row / row[j]
-        new_tableau = (tableau - column[:, None] * new_row[None, :]).at[r].set(new_row)
-        new_reduced = (reduced - reduced[j] * new_row).at[j].set(0.0)
-        moved = (new_tableau, new_value, basis.at[r].set(j), at_upper.at[k].set(~rising), new_reduced)
-        keep = optimal | infeasible
-        state = jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), (tableau, value, basis, at_upper,
-                                                                                    reduced), moved)
-        return state + (count + 1, optimal, infeasible)
+    def violations(bounds, value, basis):
+        low, high, _ = bounds
+        basic_one_hot = basis[None] == columns                                          # (N, n, P)
+        of_basis = lambda a: pick(a[:, None, :], basic_one_hot, 0)                      # (n, P)
+        v, lanes_scale = of_basis(value), of_basis(jnp.broadcast_to(scale, value.shape))
+        return (of_basis(low) - v) / lanes_scale, (v - of_basis(high)) / lanes_scale, basic_one_hot
 
-    final = jax.lax.while_loop(running, pivot, start)
+    def running(state, limit):
+        return ~state[6] & ~state[7] & (state[5] < limit)
+
+    def pivots(bounds, state, limit):
+        """Pivots of every lane until it is optimal, infeasible or at ``limit`` pivots."""
+        low, high, movable = bounds
+
+        def pivot(state):
+            tableau, value, basis, at_upper, reduced, count, _, _ = state
+            below, above, basic_one_hot = violations(bounds, value, basis)
+            worst = jnp.maximum(below, above)                                           # (n, P)
+            row_one_hot = first_of(worst == jnp.max(worst, axis=0))                     # (n, P): argmax
+            worst_r, below_r, above_r = (pick(a, row_one_hot, 0) for a in (worst, below, above))
+            optimal = worst_r <= BAND_LP_TOLERANCE
+            rising = below_r >= above_r
+            row = pick(tableau, row_one_hot[:, None, :], 0)                             # (N, P)
+            basic = jnp.any(basic_one_hot, axis=1)                                      # (N, P)
+            alpha = jnp.where(rising, -row, row)   # > 0: raising that variable moves the row's way
+            big = BAND_LP_PIVOT_TOLERANCE * jnp.max(jnp.abs(row), axis=0)
+            eligible = movable & ~basic & jnp.where(at_upper, alpha < -big, alpha > big)
+            ratio = jnp.where(eligible, jnp.abs(reduced) / jnp.where(eligible, jnp.abs(alpha), 1.0), jnp.inf)
+            least = jnp.min(ratio, axis=0)
+            col_one_hot = first_of(ratio == least)                                      # (N, P): argmin
+            j = jnp.sum(jnp.where(col_one_hot, columns[:, 0], 0), axis=0)
+            infeasible = ~optimal & ~jnp.isfinite(least)
+            k_one_hot = jnp.any(basic_one_hot & row_one_hot[None], axis=1)              # (N, P): basis[r]
+            edge = jnp.where(rising, pick(low, k_one_hot, 0), pick(high, k_one_hot, 0))
+            row_j = pick(row, col_one_hot, 0)
+            step = (pick(value, k_one_hot, 0) - edge) / row_j
+            column = pick(tableau, col_one_hot[None], 1)                                # (n, P)
+            moved_value = value - pick(column[None] * step, basic_one_hot, 1)
+            new_value = jnp.where(k_one_hot, edge, jnp.where(col_one_hot, moved_value + step, moved_value))
+            new_row = row / row_j
+            new_tableau = jnp.where(row_one_hot[:, None, :], new_row[None],
+                                    tableau - column[:, None, :] * new_row[None])
+            new_reduced = jnp.where(col_one_hot, 0.0, reduced - pick(reduced, col_one_hot, 0) * new_row)
+            new_basis = jnp.where(row_one_hot, j[None], basis)
+            new_at_upper = jnp.where(k_one_hot, ~rising, at_upper)
+            moving = running(state, limit)
+            go = moving & ~(optimal | infeasible)
+            keep = lambda old, new: jnp.where(go, new, old)
+            return (keep(tableau, new_tableau), keep(value, new_value), keep(basis, new_basis),
+                    keep(at_upper, new_at_upper), keep(reduced, new_reduced), jnp.where(moving, count + 1, count),
+                    jnp.where(moving, optimal, state[6]), jnp.where(moving, infeasible, state[7]))
+
+        return jax.lax.while_loop(lambda state: jnp.any(running(state, limit)), pivot, state)
+
+    bounds = (low, high, movable)
+    cap = BAND_LP_PIVOTS_PER_VARIABLE * (n + m)
+    if P < BAND_LP_COMPACTED_LANES:
+        final = pivots(bounds, start, cap)
+    else:
+        # Most lanes end within a few pivots, the slowest take 3-4x as many: after the first
+        # pivots, only the lanes still running go on, gathered into chunks.
+        first = pivots(bounds, start, min(BAND_LP_FIRST_PIVOTS, cap))
+        lanes_first = lambda a: jnp.moveaxis(a, -1, 0)
+
+        def rest(*lanes):
+            out = pivots(tuple(lanes_last(a) for a in lanes[:3]), tuple(lanes_last(a) for a in lanes[3:]), cap)
+            return tuple(lanes_first(a) for a in out)
+
+        final = map_selected_chunks(rest, tuple(lanes_first(a) for a in bounds), tuple(lanes_first(a) for a in first),
+                                    running(first, cap), -(-P // BAND_LP_STRAGGLER_SHARE))
+        final = tuple(lanes_last(a) for a in final)
     value = final[1]
-    optimal = ~final[7] & (jnp.max(jnp.maximum(*violations(final))) <= BAND_LP_TOLERANCE)
-    d = jnp.clip(d0 + value[:m] - value[m:2 * m], d_lower, d_upper)
+    below, above, _ = violations(bounds, value, final[2])
+    optimal = ~final[7] & (jnp.max(jnp.maximum(below, above), axis=0) <= BAND_LP_TOLERANCE)
+    d = jnp.clip(d0 + value[:m] - value[m:2 * m], d_lower, d_upper)                    # (m, P)
     cost = sum_in_order(wts.feature[j] * jnp.abs(d[j]) for j in range(m))
-    return p.x + d, jnp.where(optimal & p.feasible, cost, jnp.inf)
+    return (x + d).T, jnp.where(optimal & p.feasible, cost, jnp.inf)

@@ -209,6 +209,16 @@ def test_band_lp_equals_highs_on_docking_sized_leaves():
         e_new = e + c @ (x_new[b] - xb)
         assert np.all(e_new >= el - 1e-4) and np.all(e_new <= eu + 1e-4), (b, e_new, el, eu)
     assert 0 < infeasible < B // 2, infeasible
+    # All 400 at once (lanes last; past BAND_LP_FIRST_PIVOTS pivots the lanes still running
+    # go on in chunks): the same bits as one lane at a time.
+    from lmtcfe_jax import minimal_change
+    assert B >= minimal_change.BAND_LP_COMPACTED_LANES
+    for first_pivots in (2, minimal_change.BAND_LP_FIRST_PIVOTS):   # 2: most lanes go on
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(minimal_change, "BAND_LP_FIRST_PIVOTS", first_pivots)
+            together = jax.jit(lambda p: minimal_change.solve_band_lps(p, wts))(problems)
+        np.testing.assert_array_equal(np.asarray(together[0], np.float64), x_new)
+        np.testing.assert_array_equal(np.asarray(together[1], np.float64), cost)
 
 
 def test_data_support_keeps_counterfactuals_where_the_leaf_was_fitted():
