@@ -93,7 +93,6 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     if options.uses_exact_bounds(r.shape[1], m):
         return _solve_best(tree, x, r, cand, bound, k, cons, wts, curvature, problem, solve, objectives, options)
     state_ids = jnp.arange(S)
-    never = jnp.iinfo(jnp.int32).max
 
     def threshold(best_j):
         return jnp.minimum(best_j[:, k - 1], ceiling)
@@ -106,11 +105,19 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         state's), position (its column in cand)."""
         neg_bound, nearest = top_k(-eligible, per_state)          # (S, per_state), by bound
         open_count = jnp.sum(-neg_bound < threshold(best_j)[:, None], axis=1)
-        offsets = jnp.arange(per_state)
-        key = jnp.where(offsets[None, :] < open_count[:, None], offsets[None, :] * S + state_ids[:, None], never)
-        neg_key, flat = top_k(-key.reshape(-1), count)
+        is_open = jnp.arange(per_state)[None, :] < open_count[:, None]
+        # Each pair's slot, counted (a sort of the S * per_state pairs cost more than the
+        # solves it dealt): the open pairs in round-robin order, then the others in index order.
+        opened = is_open.astype(jnp.int32)
+        per_offset = jnp.sum(opened, axis=0)
+        rank = (jnp.cumsum(per_offset) - per_offset)[None, :] + jnp.cumsum(opened, axis=0) - opened
+        closed = 1 - opened.reshape(-1)
+        place = jnp.where(is_open.reshape(-1), rank.reshape(-1), jnp.sum(per_offset) + jnp.cumsum(closed) - closed)
+        pairs = S * per_state
+        flat = jnp.zeros(pairs, jnp.int32).at[place].set(jnp.arange(pairs, dtype=jnp.int32), unique_indices=True)
+        flat = flat[:count]
         owner, offset = flat // per_state, flat % per_state
-        return neg_key > -never, owner, offset, nearest[owner, offset]
+        return jnp.arange(count) < jnp.sum(per_offset), owner, offset, nearest[owner, offset]
 
     def solve_step(remaining, best_j, best_x, best_leaf, eligible):
         picked, owner, offset, position = deal(eligible, best_j, slots, depth)
