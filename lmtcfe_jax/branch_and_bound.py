@@ -75,19 +75,26 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     K = cand.shape[1]
     slots = S * min(leaf_chunk, K)
     depth = min(K, 4 * leaf_chunk)    # the most leaves one state takes in a step
-    boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
-    lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
-    if feasibility is not None:
-        lower, upper = feasibility.tighten(lower, upper)
-        feasible = feasible & jnp.all(lower <= upper, axis=-1)
-    if K == tree.num_leaves:  # all leaves, in order: no per-state copies
-        coef, intercept = tree.coef, tree.intercept
+    if options.distance_only and not options.sparse and feasibility is None and K == tree.num_leaves:
+        # Every leaf's offsets from its box cut once, features first: no (S, K, m) boxes
+        # gathered and transposed (the band's bound pass 1.x faster).
+        d_lower, d_upper, feasible = feasible_box_offsets(tree, x, cons)
+        bound = requirement_optima_bounds(x, r, d_lower, d_upper, tree.coef, tree.intercept, feasible, cons, wts,
+                                          options)
     else:
-        coef, intercept = tree.coef[cand], tree.intercept[cand]
-    if options.distance_only:
-        bound = requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, options)
-    else:
-        bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
+        boxes = jax.vmap(jax.vmap(feasible_box, (None, 0, None, None)), (None, 0, 0, None))
+        lower, upper, feasible = boxes(tree, cand, x, cons)                   # (S, K, m), (S, K)
+        if feasibility is not None:
+            lower, upper = feasibility.tighten(lower, upper)
+            feasible = feasible & jnp.all(lower <= upper, axis=-1)
+        if K == tree.num_leaves:  # all leaves, in order: no per-state copies
+            coef, intercept = tree.coef, tree.intercept
+        else:
+            coef, intercept = tree.coef[cand], tree.intercept[cand]
+        if options.distance_only:
+            bound = requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, options)
+        else:
+            bound = lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons, wts, contrast)
     # In contrast mode nothing at or above J(x) counts.
     ceiling = jnp.where(contrast, j_self, jnp.inf)
     if options.uses_exact_bounds(r.shape[1], m):
@@ -296,12 +303,7 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
     S, n = r.shape
     if not options.sparse:
         offsets = (jnp.moveaxis(lower - x[:, None, :], -1, 0), jnp.moveaxis(upper - x[:, None, :], -1, 0))
-        optima = _leaf_optima(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
-        if options.uses_exact_bounds(n, x.shape[1]):
-            return optima
-        # The band's relaxations bound it below; shrunk by a relative 1e-5, so that float32
-        # rounding never puts a bound above its leaf's solved D.
-        return optima * (1 - 1e-5)
+        return requirement_optima_bounds(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
     out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
     if options.mode == "change":
         lo, hi, asked = change_requirement(cons.change_up, cons.change_down)
@@ -314,6 +316,18 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
         coef, intercept = coef[None], intercept[None]
     return distance_lower_bounds(x, lower, upper, coef, intercept, r, feasible, wts, lo, hi,
                                  any_of=options.mode == "change")
+
+
+def requirement_optima_bounds(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options):
+    """:func:`requirement_lower_bounds` without L0, from the boxes' offsets from the states,
+    features first (d_lower, d_upper (m, S, K)): each leaf's optimum where it has a closed
+    form, else the band's relaxations (:func:`_leaf_optima`)."""
+    optima = _leaf_optima(x, r, d_lower, d_upper, coef, intercept, feasible, cons, wts, options)
+    if options.uses_exact_bounds(r.shape[1], x.shape[1]):
+        return optima
+    # The band's relaxations bound it below; shrunk by a relative 1e-5, so that float32
+    # rounding never puts a bound above its leaf's solved D.
+    return optima * (1 - 1e-5)
 
 
 # Closed-form modes with at least NEAREST_FIRST_FEATURES features: each state's exact optima
