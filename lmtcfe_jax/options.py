@@ -82,7 +82,7 @@ class ExplainOptions:
 # same work 4-6x slower inside the chunk loop (measured in docs/performance.md); without a
 # search there are no stragglers to bound, and the band's stragglers cost less than the
 # loop (docking size, 8,192 states: 4,241 states/s in chunks of 32, 3,834 of 1,024, 6,634
-# in one piece); about 35 KB per state at docking size (the band: ~100 KB).
+# in one piece); about 35 KB per state at docking size (the band: ~60 KB, 950 MiB for 16,384 states).
 UNLOOPED_STATES = 16384
 
 
