@@ -268,26 +268,22 @@ def closed_form_solver(options: ExplainOptions, cons: Constraints):
 
 
 def lanes_leaf_solver(options: ExplainOptions, cons: Constraints):
-    """:func:`leaf_solver` over lanes: solve(sub, wts, curvature) with sub and curvature
-    (P, ...) -> (P, m); the hard band's LP (no L0) worked lanes last."""
-    if options.target_band and not options.sparse and closed_form_solver(options, cons) is None:
-        return lambda sub, wts, curvature: solve_band_lps(sub, wts)[0]
-    return jax.vmap(leaf_solver(options, cons), (0, None, 0))
-
-
-def leaf_solver(options: ExplainOptions, cons: Constraints):
-    """The exact per-leaf solver of the options' mode: solve(sub, wts, curvature) -> (m,)."""
+    """The exact per-leaf solver of the options' mode over lanes: solve(sub, wts, curvature)
+    with sub and curvature (P, ...) -> (P, m)."""
     closed_form = closed_form_solver(options, cons)
     if closed_form is not None:
-        return lambda sub, wts, curvature: closed_form(sub, wts)[0]
-    if options.target_band and not options.sparse:
-        return lambda sub, wts, curvature: solve_band_lp(sub, wts)[0]
-    if options.target_band and cons.input_lower.shape[0] <= options.solver.max_subset_dim:
+        one = lambda sub, wts, curvature: closed_form(sub, wts)[0]
+    elif options.target_band and not options.sparse:
+        # Worked lanes last: vmapping the one-lane LP ran as gathers and scatters per lane.
+        return lambda sub, wts, curvature: solve_band_lps(sub, wts)[0]
+    elif options.target_band and cons.input_lower.shape[0] <= options.solver.max_subset_dim:
         # Exact L0: the exact LP per support.
-        return lambda sub, wts, curvature: subset_enumeration(sub, wts, lambda q: solve_band_lp(q, wts)[0])
-    return functools.partial(solve_leaf, opts=options.solver, contrast=options.contrast,
-                             output_bounded=options.output_bounded or options.target_band, sparse=options.sparse,
-                             feasibility=options.feasibility)
+        one = lambda sub, wts, curvature: subset_enumeration(sub, wts, lambda q: solve_band_lp(q, wts)[0])
+    else:
+        one = functools.partial(solve_leaf, opts=options.solver, contrast=options.contrast,
+                                output_bounded=options.output_bounded or options.target_band, sparse=options.sparse,
+                                feasibility=options.feasibility)
+    return jax.vmap(one, (0, None, 0))
 
 
 def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons: Constraints, wts: Weights,

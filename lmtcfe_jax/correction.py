@@ -9,8 +9,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.batching import MIN_ROWS, map_selected_chunks, pad_rows, vmap_clear_of_epilogue
-from lmtcfe_jax.branch_and_bound import leaf_solver, requirement_problem, tightened, usable_points
+from lmtcfe_jax.batching import MIN_ROWS, clear_of_epilogue, map_selected_chunks, pad_rows
+from lmtcfe_jax.branch_and_bound import lanes_leaf_solver, requirement_problem, tightened, usable_points
 from lmtcfe_jax.minimal_change import change_margin
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.problem import leaf_problem, matvec, objective_of_error
@@ -103,11 +103,11 @@ class _Rounds:
         by as much, has a lower black-box J (and where ``move``)."""
         options, wts = self.options, self.wts
         x_cf, y_bb, j_bb = carry
-        solve_one = leaf_solver(options, self.aim) if options.distance_only else functools.partial(
+        solve_lanes = lanes_leaf_solver(options, self.aim) if options.distance_only else jax.vmap(functools.partial(
             solve_leaf, opts=options.solver, contrast=options.contrast, output_bounded=bounded,
-            sparse=options.sparse, feasibility=options.feasibility)
+            sparse=options.sparse, feasibility=options.feasibility), (0, None, 0))
         lanes = lambda a: a.reshape((-1,) + a.shape[2:])
-        solve = vmap_clear_of_epilogue(solve_one, (0, None, 0))
+        solve = clear_of_epilogue(solve_lanes, (0, None, 0))
         x_new = solve(jax.tree_util.tree_map(lanes, problem), wts, lanes(curvature)).reshape(x_cf.shape)
         # A point short of an unreachable band still counts where it misses by less.
         usable = move & valid & usable_points(problem._replace(e_lower=sub.e_lower, e_upper=sub.e_upper), x_new,

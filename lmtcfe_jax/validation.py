@@ -128,7 +128,7 @@ def checked_inputs(tree, states, *, mode, target, black_box, num_explanations, c
         target_rounds=target_rounds, state_chunk=min(int(state_chunk), max(B, MIN_ROWS)), leaf_chunk=int(leaf_chunk),
         solver=solver, target_band=bool(target_band), support=support, support_margin=float(support_margin),
         min_support=int(min_support))
-    if auto_chunk and num_candidates == L and (options.uses_exact_bounds(n, m) or (target_band and sparsity == 0)):
+    if auto_chunk and num_candidates == L and (options.uses_exact_bounds(n, m) or (options.target_band and not options.sparse)):
         options = dataclasses.replace(options, state_chunk=min(max(B, MIN_ROWS), UNLOOPED_STATES))
     quadratic = np.float32(-alpha if mode == "contrast" else 0.0 if (mode == "change" or target_band) else beta)
     _check_term_sizes(tree, constraints, f_scale, o_scale, quadratic, mode)
