@@ -24,6 +24,14 @@ FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most
 # Refined bounds: pairs refined per step, in solve slots (refining one costs a fraction of
 # solving it).
 REFINE_SLOTS = 4
+# A step whose open pairs fit in 1/FEW_SLOTS_SHARE of the slots solves only that many lanes
+# (where those are at least FEW_LANES_MIN): a search's late steps have few open pairs left
+# (the docking-size band in one piece: 522, 63, 11 and 2 of 8,192 slots), and every lane
+# dealt is solved, picked or not. Side by side: 15.4k -> 20.1k states/s, with 1/2 and 1/64
+# as well 21.4k but compiled for 4 s more. Small steps (chunks of states) gain nothing
+# and would compile the step twice.
+FEW_SLOTS_SHARE = 8
+FEW_LANES_MIN = 256
 
 
 def candidate_leaves(tree, x, state_leaf, cons, wts, num_candidates, ordering):
@@ -75,6 +83,7 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     K = cand.shape[1]
     slots = S * min(leaf_chunk, K)
     depth = min(K, 4 * leaf_chunk)    # the most leaves one state takes in a step
+    few_lanes = slots // FEW_SLOTS_SHARE
     if options.distance_only and not options.sparse and feasibility is None and K == tree.num_leaves:
         # Every leaf's offsets from its box cut once, features first: no (S, K, m) boxes
         # gathered per pair and transposed (the band: 22 -> 8 us per state in the profile).
@@ -127,7 +136,16 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
         return jnp.arange(count) < jnp.sum(per_offset), owner, offset, nearest[owner, offset]
 
     def solve_step(remaining, best_j, best_x, best_leaf, eligible):
-        picked, owner, offset, position = deal(eligible, best_j, slots, depth)
+        """Solves the open pairs of ``eligible`` (up to the slots), in ``few_lanes`` lanes
+        where those hold them."""
+        if few_lanes < FEW_LANES_MIN:
+            return solve_lanes(slots, remaining, best_j, best_x, best_leaf, eligible)
+        open_pairs = jnp.sum(jnp.minimum(jnp.sum(eligible < threshold(best_j)[:, None], axis=1), depth))
+        return jax.lax.cond(open_pairs <= few_lanes, functools.partial(solve_lanes, few_lanes),
+                            functools.partial(solve_lanes, slots), remaining, best_j, best_x, best_leaf, eligible)
+
+    def solve_lanes(lanes, remaining, best_j, best_x, best_leaf, eligible):
+        picked, owner, offset, position = deal(eligible, best_j, lanes, depth)
         leaves = cand[owner, position]
         sub = tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])

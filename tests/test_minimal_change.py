@@ -425,6 +425,28 @@ def test_nearest_first_bound_never_exceeds_a_leafs_optimum(case):
     assert held(bound) >= max(0.75, min(held(distance) + 0.1, 1.0))
 
 
+
+def test_a_step_with_few_open_pairs_solves_them_in_few_lanes(monkeypatch):
+    """A branch-and-bound step whose open pairs fit in 1/FEW_SLOTS_SHARE of its slots
+    solves only that many lanes: the same explanations, bit for bit, as every slot solved
+    (a batch large enough to have such steps, the band in one piece)."""
+    tree = _tree(4, 3, 40, 23)
+    states = np.random.default_rng(23).uniform(-1, 1, (1200, 4)).astype(np.float32)
+    band = dict(mode="target", target_band=True, target=np.asarray(tree.predict(states[:1]))[0] + 0.2,
+                support="data")
+    options = _checked(tree, states, **band)[1]
+    assert options.state_chunk * options.leaf_chunk // branch_and_bound.FEW_SLOTS_SHARE >= \
+        branch_and_bound.FEW_LANES_MIN
+    few = explain(tree, states, **band)
+    monkeypatch.setattr(branch_and_bound, "FEW_LANES_MIN", 10 ** 9)
+    jax.clear_caches()   # compiled again, with the constant
+    every = explain(tree, states, **band)
+    jax.clear_caches()
+    assert np.asarray(few.status).tolist() == np.asarray(every.status).tolist()
+    assert np.mean(np.asarray(few.valid)) > 0.5
+    for name in ("x_cf", "objective", "leaf"):
+        np.testing.assert_array_equal(np.asarray(getattr(few, name)), np.asarray(getattr(every, name)))
+
 def _checked(tree, states, **kwargs):
     """explain()'s checked inputs and options for these arguments (its defaults elsewhere)."""
     import inspect
