@@ -29,6 +29,7 @@ several outputs moves several linear functions at once: an LP per leaf, solved e
 from __future__ import annotations
 
 import itertools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,19 +68,65 @@ def interval_move(d_lower, d_upper, coef, e0, lo, hi, wts: Weights, sparse: bool
 def knapsack_costs(d_lower, d_upper, coef, e0, lo, hi, feature_weight):
     """D of :func:`interval_move` without L0 for a batch of problems laid out features
     first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...), feature_weight (m,); +inf where
-    no point of the box meets the interval. Elementwise operations over the batch (the m
-    features and m² price comparisons unrolled): XLA on CPU vectorises these over the
-    batch, where vmapping interval_move reduces over a minor axis of m."""
-    moves, met = _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
-    return jnp.where(met, sum_in_order(feature_weight[j] * jnp.abs(d) for j, d in enumerate(moves)), jnp.inf)
+    no point of the box meets the interval. The cost of the box point nearest the state
+    plus, the coordinates sorted by price (a sorting network of min/max pairs), each price
+    times what its coordinate fills of the shortfall: elementwise operations over the
+    batch, which XLA on CPU vectorises (the moves' m² price comparisons cost about twice
+    as much)."""
+    m = coef.shape[0]
+    start, _, _, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
+    # Coordinates without room have capacity 0 and then cost nothing: price 0, not +inf.
+    price = [jnp.where(capacity[j] > 0, price[j], 0.0) for j in range(m)]
+    capacity = list(capacity)
+    for a, b in _sorting_network(m):
+        ordered = price[a] <= price[b]
+        price[a], price[b] = jnp.minimum(price[a], price[b]), jnp.maximum(price[a], price[b])
+        capacity[a], capacity[b] = (jnp.where(ordered, capacity[a], capacity[b]),
+                                    jnp.where(ordered, capacity[b], capacity[a]))
+    filled, extra = 0.0, 0.0
+    for p, c in zip(price, capacity):
+        extra = extra + p * jnp.clip(shortfall - filled, 0.0, c)
+        filled = filled + c
+    reach = sum_in_order(feature_weight[j] * jnp.abs(start[j]) for j in range(m))
+    return jnp.where((filled >= shortfall) & (lo <= hi), reach + extra, jnp.inf)
 
 
-def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=None):
-    """The fractional knapsack behind both: from the box point nearest the state, the
-    coordinates that move ``e0 + coef . d`` most per unit of weighted distance fill the
-    shortfall first (ties: the lower index), only the ``allowed`` ones (m,) where given.
-    Features first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...). Returns the move per
-    coordinate (a list of m (...) arrays) and whether it meets [lo, hi] (...)."""
+def _sorting_network(m: int):
+    """Batcher's odd-even merge sort of m items as compare-exchange pairs (a, b), a < b
+    (those past the last item dropped: as if padded with +inf)."""
+    size = 1
+    while size < m:
+        size *= 2
+    pairs = []
+    p = 1
+    while p < size:
+        k = p
+        while k >= 1:
+            for j in range(k % p, size - k, 2 * k):
+                for i in range(min(k, size - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return [(a, b) for a, b in pairs if b < m]
+
+
+class _Knapsack(NamedTuple):
+    """A fractional knapsack per coordinate (lists of m arrays): its start (the box point
+    nearest the state), its coefficient signed to move the output towards the interval,
+    that coefficient's size, its capacity (output moved within the box's room) and its
+    price per unit of output (+inf without room); and the shortfall at the start."""
+    start: list
+    toward: list
+    slope: list
+    capacity: list
+    price: list
+    shortfall: jax.Array
+
+
+def _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight) -> _Knapsack:
+    """The fractional knapsack of moving ``e0 + coef . d`` into [lo, hi] from the box point
+    nearest the state (features first, as :func:`_knapsack_moves`)."""
     m = coef.shape[0]
     d0 = [jnp.clip(0.0, d_lower[j], d_upper[j]) for j in range(m)]
     g0 = e0 + sum_in_order(coef[j] * d0[j] for j in range(m))
@@ -89,8 +136,20 @@ def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=
     slope = [jnp.abs(cj) for cj in c]
     room = [jnp.where(c[j] > 0, d_upper[j] - d0[j], jnp.where(c[j] < 0, d0[j] - d_lower[j], 0.0)) for j in range(m)]
     capacity = [jnp.where(slope[j] > 0, slope[j] * room[j], 0.0) for j in range(m)]
-    safe_slope = [jnp.where(s > 0, s, 1.0) for s in slope]
+    safe_slope = [jnp.where(sl > 0, sl, 1.0) for sl in slope]
     price = [jnp.where(capacity[j] > 0, feature_weight[j] / safe_slope[j], jnp.inf) for j in range(m)]
+    return _Knapsack(d0, c, slope, capacity, price, shortfall)
+
+
+def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=None):
+    """The fractional knapsack behind both: from the box point nearest the state, the
+    coordinates that move ``e0 + coef . d`` most per unit of weighted distance fill the
+    shortfall first (ties: the lower index), only the ``allowed`` ones (m,) where given.
+    Features first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...). Returns the move per
+    coordinate (a list of m (...) arrays) and whether it meets [lo, hi] (...)."""
+    m = coef.shape[0]
+    d0, c, slope, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
+    safe_slope = [jnp.where(sl > 0, sl, 1.0) for sl in slope]
     cap = capacity if allowed is None else [jnp.where(allowed[j], capacity[j], 0.0) for j in range(m)]
     moves = []
     for j in range(m):

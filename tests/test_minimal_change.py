@@ -470,3 +470,47 @@ def test_the_band_without_l0_explains_its_states_in_one_piece():
     assert _checked(tree, states, sparsity=0.1, **band)[1].state_chunk == auto_state_chunk(tree.num_leaves, 4)
     assert _checked(tree, states, mode="target", target=band["target"])[1].state_chunk == auto_state_chunk(
         tree.num_leaves, 4)
+
+
+@pytest.mark.parametrize("m", [1, 3, 8])
+def test_knapsack_costs_equal_the_cost_of_the_knapsacks_moves(m):
+    """knapsack_costs (prices sorted by a network of min/max pairs) equals D of the moves
+    interval_move makes (the m² price comparisons), infeasible where they are, on boxes
+    open on a side, zero coefficients and weights, one-sided and empty intervals."""
+    from lmtcfe_jax.minimal_change import interval_move, knapsack_costs
+    from lmtcfe_jax.problem import Weights
+    rng = np.random.default_rng(m)
+    B = 4000
+    d_lower = rng.uniform(-2, 1, (B, m)).astype(np.float32)
+    d_upper = d_lower + rng.uniform(0, 2, (B, m)).astype(np.float32)
+    d_upper[: B // 10] = np.inf
+    coef = rng.normal(size=(B, m)).astype(np.float32)
+    coef[rng.uniform(size=(B, m)) < 0.2] = 0.0
+    e0, lo = rng.normal(size=B).astype(np.float32), rng.normal(size=B).astype(np.float32)
+    hi = lo + rng.uniform(-0.2, 3, B).astype(np.float32)
+    hi[B // 10: B // 5], lo[B // 5: 3 * B // 10] = np.inf, -np.inf
+    weight = rng.uniform(0.1, 2, m).astype(np.float32)
+    if m > 1:
+        weight[0] = 0.0
+    wts = Weights(feature=jnp.asarray(weight), output=jnp.ones(1), change_tol=jnp.full(m, 1e-6), quadratic=0.0,
+                  sparsity=0.0)
+    costs = np.asarray(knapsack_costs(d_lower.T, d_upper.T, coef.T, e0, lo, hi, jnp.asarray(weight)))
+    _, moved = jax.vmap(lambda a, b, c, e, l, h: interval_move(a, b, c, e, l, h, wts, False))(
+        d_lower, d_upper, coef, e0, lo, hi)
+    moved = np.asarray(moved)
+    assert np.array_equal(np.isfinite(costs), np.isfinite(moved))
+    assert 0.2 < np.isfinite(costs).mean() < 1.0
+    np.testing.assert_allclose(costs[np.isfinite(costs)], moved[np.isfinite(moved)], rtol=1e-5, atol=1e-6)
+
+
+def test_the_sorting_network_sorts_every_order():
+    """Batcher's network for m items sorts every 0-1 sequence (so, every sequence)."""
+    import itertools
+
+    from lmtcfe_jax.minimal_change import _sorting_network
+    for m in range(1, 11):
+        for bits in itertools.product([0, 1], repeat=m):
+            values = list(bits)
+            for a, b in _sorting_network(m):
+                values[a], values[b] = min(values[a], values[b]), max(values[a], values[b])
+            assert values == sorted(bits), m
