@@ -266,8 +266,10 @@ def solve_band_lps(p: LeafProblem, wts: Weights):
     outputs' errors s = e(d0) + C (p - q) (bounded by the band), the basis starts as the
     errors and each pivot brings the most violated error (in output scales) to its band's
     edge by the move with the least reduced cost per unit of it. A row that no move can
-    fix means no point of the box meets the band. Returns x' (P, m) and D (P,), +inf where
-    none meets the band or the pivots ran out (a cap of BAND_LP_PIVOTS_PER_VARIABLE * (n + m))."""
+    fix means no point of the box meets the band. Each row keeps its basic variable's
+    value, bounds and scale (the other variables sit at a bound), so a pivot reads them
+    per row, not from all N variables. Returns x' (P, m) and D (P,), +inf where none meets
+    the band or the pivots ran out (a cap of BAND_LP_PIVOTS_PER_VARIABLE * (n + m))."""
     lanes_last = lambda a: jnp.moveaxis(a, 0, -1)
     x, lower, upper = lanes_last(p.x), lanes_last(p.lower), lanes_last(p.upper)           # (m, P)
     coef = jnp.moveaxis(p.coef, 0, -1)                                                  # (n, m, P)
@@ -278,16 +280,21 @@ def solve_band_lps(p: LeafProblem, wts: Weights):
     d0 = jnp.clip(0.0, d_lower, d_upper)
     low = jnp.concatenate([jnp.zeros((2 * m, P)), e_lower])                             # (N, P)
     high = jnp.concatenate([d_upper - d0, d0 - d_lower, e_upper])
-    scale = jnp.concatenate([1 / wts.feature, 1 / wts.feature, 1 / jnp.sqrt(wts.output)])[:, None]
+    scale = jnp.broadcast_to(jnp.concatenate([1 / wts.feature, 1 / wts.feature, 1 / jnp.sqrt(wts.output)])[:, None],
+                             (N, P))
     movable = high > low
     # B^-1 A with the basis B = -I of the errors' columns in C p - C q - s = -e(d0).
     identity = jnp.broadcast_to(jnp.eye(n)[:, :, None], (n, n, P))
     e_near = e0 + sum_in_order(coef[:, j] * d0[j] for j in range(m))
-    start = (jnp.concatenate([-coef, coef, identity], axis=1), jnp.concatenate([jnp.zeros((2 * m, P)), e_near]),
-             jnp.broadcast_to(jnp.arange(2 * m, N)[:, None], (n, P)), jnp.zeros((N, P), bool),
+    errors = jnp.arange(2 * m, N)
+    columns = jnp.arange(N)[:, None]                                                    # (N, 1)
+    # (tableau, each row's basic value, low, high, scale and variable, which variables are
+    # basic, which sit at their upper bound, reduced costs, pivots, optimal, infeasible)
+    start = (jnp.concatenate([-coef, coef, identity], axis=1), e_near, e_lower, e_upper, scale[2 * m:],
+             jnp.broadcast_to(errors[:, None], (n, P)), jnp.broadcast_to(columns >= 2 * m, (N, P)),
+             jnp.zeros((N, P), bool),
              jnp.broadcast_to(jnp.concatenate([wts.feature, wts.feature, jnp.zeros(n)])[:, None], (N, P)),
              jnp.zeros(P, jnp.int32), jnp.zeros(P, bool), jnp.zeros(P, bool))
-    columns = jnp.arange(N)[:, None, None]                                              # (N, 1, 1)
 
     def first_of(hits):
         """The first True along axis 0 of hits (K, P), one-hot; a one-operand reduction
@@ -299,61 +306,63 @@ def solve_band_lps(p: LeafProblem, wts: Weights):
         """The entry of a that one_hot marks along axis (exactly: one term)."""
         return jnp.sum(jnp.where(one_hot, a, 0.0), axis=axis)
 
-    def violations(bounds, value, basis):
-        low, high, _ = bounds
-        basic_one_hot = basis[None] == columns                                          # (N, n, P)
-        of_basis = lambda a: pick(a[:, None, :], basic_one_hot, 0)                      # (n, P)
-        v, lanes_scale = of_basis(value), of_basis(jnp.broadcast_to(scale, value.shape))
-        return (of_basis(low) - v) / lanes_scale, (v - of_basis(high)) / lanes_scale, basic_one_hot
+    def violations(state):
+        """How far each row's basic value lies below its low and above its high, in its
+        scale: (n, P) each."""
+        value, row_low, row_high, row_scale = state[1:5]
+        return (row_low - value) / row_scale, (value - row_high) / row_scale
 
     def running(state, limit):
-        return ~state[6] & ~state[7] & (state[5] < limit)
+        return ~state[10] & ~state[11] & (state[9] < limit)
 
     def pivots(bounds, state, limit):
         """Pivots of every lane until it is optimal, infeasible or at ``limit`` pivots."""
-        low, high, movable = bounds
+        low, high, scale, movable = bounds
 
         def pivot(state):
-            tableau, value, basis, at_upper, reduced, count, _, _ = state
-            below, above, basic_one_hot = violations(bounds, value, basis)
+            tableau, value, row_low, row_high, row_scale, basis, basic, at_upper, reduced, count, _, _ = state
+            below, above = violations(state)
             worst = jnp.maximum(below, above)                                           # (n, P)
             row_one_hot = first_of(worst == jnp.max(worst, axis=0))                     # (n, P): argmax
             worst_r, below_r, above_r = (pick(a, row_one_hot, 0) for a in (worst, below, above))
             optimal = worst_r <= BAND_LP_TOLERANCE
             rising = below_r >= above_r
             row = pick(tableau, row_one_hot[:, None, :], 0)                             # (N, P)
-            basic = jnp.any(basic_one_hot, axis=1)                                      # (N, P)
             alpha = jnp.where(rising, -row, row)   # > 0: raising that variable moves the row's way
             big = BAND_LP_PIVOT_TOLERANCE * jnp.max(jnp.abs(row), axis=0)
             eligible = movable & ~basic & jnp.where(at_upper, alpha < -big, alpha > big)
             ratio = jnp.where(eligible, jnp.abs(reduced) / jnp.where(eligible, jnp.abs(alpha), 1.0), jnp.inf)
             least = jnp.min(ratio, axis=0)
             col_one_hot = first_of(ratio == least)                                      # (N, P): argmin
-            j = jnp.sum(jnp.where(col_one_hot, columns[:, 0], 0), axis=0)
+            j = jnp.sum(jnp.where(col_one_hot, columns, 0), axis=0)
             infeasible = ~optimal & ~jnp.isfinite(least)
-            k_one_hot = jnp.any(basic_one_hot & row_one_hot[None], axis=1)              # (N, P): basis[r]
-            edge = jnp.where(rising, pick(low, k_one_hot, 0), pick(high, k_one_hot, 0))
+            k_one_hot = columns == pick(basis, row_one_hot, 0)                          # (N, P): basis[r]
+            edge = jnp.where(rising, pick(row_low, row_one_hot, 0), pick(row_high, row_one_hot, 0))
             row_j = pick(row, col_one_hot, 0)
-            step = (pick(value, k_one_hot, 0) - edge) / row_j
+            step = (pick(value, row_one_hot, 0) - edge) / row_j
             column = pick(tableau, col_one_hot[None], 1)                                # (n, P)
-            moved_value = value - pick(column[None] * step, basic_one_hot, 1)
-            new_value = jnp.where(k_one_hot, edge, jnp.where(col_one_hot, moved_value + step, moved_value))
+            entering = pick(jnp.where(at_upper, high, low), col_one_hot, 0) + step
+            new_value = jnp.where(row_one_hot, entering, value - column * step)
+            enter = lambda a, rows: jnp.where(row_one_hot, pick(a, col_one_hot, 0), rows)
             new_row = row / row_j
             new_tableau = jnp.where(row_one_hot[:, None, :], new_row[None],
                                     tableau - column[:, None, :] * new_row[None])
             new_reduced = jnp.where(col_one_hot, 0.0, reduced - pick(reduced, col_one_hot, 0) * new_row)
             new_basis = jnp.where(row_one_hot, j[None], basis)
+            new_basic = col_one_hot | (basic & ~k_one_hot)
             new_at_upper = jnp.where(k_one_hot, ~rising, at_upper)
             moving = running(state, limit)
             go = moving & ~(optimal | infeasible)
             keep = lambda old, new: jnp.where(go, new, old)
-            return (keep(tableau, new_tableau), keep(value, new_value), keep(basis, new_basis),
-                    keep(at_upper, new_at_upper), keep(reduced, new_reduced), jnp.where(moving, count + 1, count),
-                    jnp.where(moving, optimal, state[6]), jnp.where(moving, infeasible, state[7]))
+            return (keep(tableau, new_tableau), keep(value, new_value), keep(row_low, enter(low, row_low)),
+                    keep(row_high, enter(high, row_high)), keep(row_scale, enter(scale, row_scale)),
+                    keep(basis, new_basis), keep(basic, new_basic), keep(at_upper, new_at_upper),
+                    keep(reduced, new_reduced), jnp.where(moving, count + 1, count),
+                    jnp.where(moving, optimal, state[10]), jnp.where(moving, infeasible, state[11]))
 
         return jax.lax.while_loop(lambda state: jnp.any(running(state, limit)), pivot, state)
 
-    bounds = (low, high, movable)
+    bounds = (low, high, scale, movable)
     cap = BAND_LP_PIVOTS_PER_VARIABLE * (n + m)
     if P < BAND_LP_COMPACTED_LANES:
         final = pivots(bounds, start, cap)
@@ -364,15 +373,17 @@ def solve_band_lps(p: LeafProblem, wts: Weights):
         lanes_first = lambda a: jnp.moveaxis(a, -1, 0)
 
         def rest(*lanes):
-            out = pivots(tuple(lanes_last(a) for a in lanes[:3]), tuple(lanes_last(a) for a in lanes[3:]), cap)
+            out = pivots(tuple(lanes_last(a) for a in lanes[:4]), tuple(lanes_last(a) for a in lanes[4:]), cap)
             return tuple(lanes_first(a) for a in out)
 
         final = map_selected_chunks(rest, tuple(lanes_first(a) for a in bounds), tuple(lanes_first(a) for a in first),
                                     running(first, cap), -(-P // BAND_LP_STRAGGLER_SHARE))
         final = tuple(lanes_last(a) for a in final)
-    value = final[1]
-    below, above, _ = violations(bounds, value, final[2])
-    optimal = ~final[7] & (jnp.max(jnp.maximum(below, above), axis=0) <= BAND_LP_TOLERANCE)
+    below, above = violations(final)
+    optimal = ~final[11] & (jnp.max(jnp.maximum(below, above), axis=0) <= BAND_LP_TOLERANCE)
+    # Each variable's value: its row's where basic, else the bound it sits at.
+    basic_one_hot = final[5][None] == columns[:, :, None]                               # (N, n, P)
+    value = jnp.where(final[6], pick(final[1][None], basic_one_hot, 1), jnp.where(final[7], high, low))
     d = jnp.clip(d0 + value[:m] - value[m:2 * m], d_lower, d_upper)                    # (m, P)
     cost = sum_in_order(wts.feature[j] * jnp.abs(d[j]) for j in range(m))
     return (x + d).T, jnp.where(optimal & p.feasible, cost, jnp.inf)
