@@ -17,7 +17,7 @@ from lmtcfe_jax.problem import leaf_problem, matvec, objective_of_error
 from lmtcfe_jax.solve import leaf_curvature, solve_leaf
 
 CORRECTION_CHUNK = 256   # states per chunk of the correction rounds
-TARGET_CHUNK = 32   # states per chunk of the target rounds
+TARGET_CHUNK = 64   # tracks per chunk of the target rounds
 TRUST_RADIUS = 0.1  # target rounds: the first trust region, feature scales each way
 # Correction in the modes with a hard requirement aims past it, a margin for the error of
 # the black box's linearisation: 5% more change, or 0.9 of the band.
@@ -167,9 +167,10 @@ def confirm(tree, x, r, y_ref, x_cf, leaf, valid, y_bb, *, cons, wts, output_sca
     counterfactuals the black box confirms: each state's counterfactuals and one more
     track from the state itself (a counterfactual may sit where the black box cannot
     reach the requirement nearby; the state, with the black box's output there ``y_ref``,
-    is the other start). Each round runs on the states that still miss, gathered into
-    chunks of ``chunk`` rows, so the work follows how many miss. Arguments and result as
-    :func:`correct`, y_ref: (S, n)."""
+    is the other start). Each round moves the tracks that still miss, of states none of
+    whose k counterfactuals meets the requirement yet, gathered into chunks of ``chunk``
+    tracks, so the work follows how many miss. Arguments and result as :func:`correct`,
+    y_ref: (S, n)."""
     S, k, m = x_cf.shape
     ctx = _Rounds(x, r, cons=cons, wts=wts, output_scale=output_scale, options=options)
     first = valid[:, :1]
@@ -180,12 +181,12 @@ def confirm(tree, x, r, y_ref, x_cf, leaf, valid, y_bb, *, cons, wts, output_sca
     band = 0.9 * options.target_tolerance * output_scale   # a margin for the linearisation's error
 
     def chunk_round(x, r, leaf, valid, z, y, j, radius):
-        # Target mode: the band as output bounds (unless output bounds are given);
-        # change mode: the asked change. A trust region around each point over the whole
-        # input box in place of the leaf box.
+        # One moving track per row (a slot axis of one). Target mode: the band as output
+        # bounds (unless output bounds are given); change mode: the asked change. A trust
+        # region around each point over the whole input box in place of the leaf box.
+        leaf, valid, z, y, j, radius = (a[:, None] for a in (leaf, valid, z, y, j, radius))
         rounds = ctx.of_rows(x, r)
         sub = rounds.leaf_problems(tree, leaf)
-        moving = _moving(rounds.miss(y), valid, k)
         problem, curvature = rounds.linearised(sub, z, y, valid)
         lo_in = jnp.where(cons.immutable, x, cons.input_lower)[:, None, :]
         hi_in = jnp.where(cons.immutable, x, cons.input_upper)[:, None, :]
@@ -195,12 +196,19 @@ def confirm(tree, x, r, y_ref, x_cf, leaf, valid, y_bb, *, cons, wts, output_sca
         problem = tightened(problem._replace(lower=jnp.clip(z - reach, lo_in, hi_in),
                                              upper=jnp.clip(z + reach, lo_in, hi_in),
                                              e_lower=e_lower, e_upper=e_upper), options.feasibility)
-        (z, y, j), better = rounds.step((z, y, j), sub, valid, problem, curvature, True, moving)
-        return z, y, j, jnp.where(moving, jnp.where(better, 2.0 * radius, 0.5 * radius), radius)
+        (z, y, j), better = rounds.step((z, y, j), sub, valid, problem, curvature, True, valid)
+        return z[:, 0], y[:, 0], j[:, 0], jnp.where(better, 2.0 * radius, 0.5 * radius)[:, 0]
+
+    # The rounds gather the moving tracks, not their states: a state whose other track
+    # meets the requirement moves one track of two (in the docking job, over half of the
+    # states the rounds move).
+    rows = lambda a: a.reshape((S * (k + 1),) + a.shape[2:])
+    track_inputs = (jnp.repeat(x, k + 1, axis=0), jnp.repeat(r, k + 1, axis=0), rows(leaf_all), rows(valid_all))
 
     def target_round(carry, _):
-        still = jnp.any(_moving(ctx.miss(carry[1]), valid_all, k), axis=1)
-        return map_selected_chunks(chunk_round, (x, r, leaf_all, valid_all), carry, still, chunk), None
+        moving = _moving(ctx.miss(carry[1]), valid_all, k)
+        moved = map_selected_chunks(chunk_round, track_inputs, tuple(rows(a) for a in carry), rows(moving), chunk)
+        return tuple(a.reshape(b.shape) for a, b in zip(moved, carry)), None
 
     carry, _ = jax.lax.scan(target_round, tracks + (jnp.full((S, k + 1), TRUST_RADIUS),), None, length=rounds)
     z, y, j = carry[:3]
