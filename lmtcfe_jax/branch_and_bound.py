@@ -113,13 +113,13 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     def threshold(best_j):
         return jnp.minimum(best_j[:, k - 1], ceiling)
 
-    def deal(eligible, best_j, count, per_state):
-        """Up to ``count`` open pairs among ``eligible`` (S, K) bounds (+inf: not eligible),
-        each state's in order of bound, dealt round-robin: every state's first open leaf,
-        then every state's second, ... (at most ``per_state`` each). The (owner, position)
-        pairs are distinct, picked or not. Returns picked, owner, offset (its rank among the
-        state's), position (its column in cand)."""
-        neg_bound, nearest = top_k(-eligible, per_state)          # (S, per_state), by bound
+    def deal(neg_bound, nearest, best_j, count):
+        """Up to ``count`` open pairs among each state's eligible pairs by bound, lowest
+        first (``neg_bound`` (S, per_state) their bounds negated, ``nearest`` their columns
+        in cand), dealt round-robin: every state's first open leaf, then every state's
+        second, ... The (owner, position) pairs are distinct, picked or not. Returns picked,
+        owner, offset (its rank among the state's), position (its column in cand)."""
+        per_state = nearest.shape[1]
         open_count = jnp.sum(-neg_bound < threshold(best_j)[:, None], axis=1)
         is_open = jnp.arange(per_state)[None, :] < open_count[:, None]
         # Each pair's slot, counted (a sort of the S * per_state pairs cost more than the
@@ -138,14 +138,15 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     def solve_step(remaining, best_j, best_x, best_leaf, eligible):
         """Solves the open pairs of ``eligible`` (up to the slots), in ``few_lanes`` lanes
         where those hold them."""
+        listed = top_k(-eligible, depth)          # (S, depth), by bound
         if few_lanes < FEW_LANES_MIN:
-            return solve_lanes(slots, remaining, best_j, best_x, best_leaf, eligible)
-        open_pairs = jnp.sum(jnp.minimum(jnp.sum(eligible < threshold(best_j)[:, None], axis=1), depth))
+            return solve_lanes(slots, remaining, best_j, best_x, best_leaf, listed)
+        open_pairs = jnp.sum(-listed[0] < threshold(best_j)[:, None])
         return jax.lax.cond(open_pairs <= few_lanes, functools.partial(solve_lanes, few_lanes),
-                            functools.partial(solve_lanes, slots), remaining, best_j, best_x, best_leaf, eligible)
+                            functools.partial(solve_lanes, slots), remaining, best_j, best_x, best_leaf, listed)
 
-    def solve_lanes(lanes, remaining, best_j, best_x, best_leaf, eligible):
-        picked, owner, offset, position = deal(eligible, best_j, lanes, depth)
+    def solve_lanes(lanes, remaining, best_j, best_x, best_leaf, listed):
+        picked, owner, offset, position = deal(*listed, best_j, lanes)
         leaves = cand[owner, position]
         sub = tightened(problem(tree, leaves, x[owner], r[owner], cons), feasibility)
         x_new = solve(sub, wts, curvature[leaves])
@@ -181,7 +182,8 @@ def branch_and_bound(tree, x, r, state_leaf, j_self, *, cons, wts, curvature, op
     refine_depth = min(K, REFINE_SLOTS * depth)
 
     def refine_step(remaining, unrefined, best_j, waiting):
-        picked, owner, _, position = deal(waiting, best_j, min(REFINE_SLOTS * slots, S * refine_depth), refine_depth)
+        picked, owner, _, position = deal(*top_k(-waiting, refine_depth), best_j,
+                                          min(REFINE_SLOTS * slots, S * refine_depth))
         sub = problem(tree, cand[owner, position], x[owner], r[owner], cons)
         old = remaining[owner, position]
         tighter = jnp.where(picked, jnp.maximum(old, refine_bound(sub, wts, solver.refine_sweeps)), old)

@@ -74,7 +74,7 @@ def knapsack_costs(d_lower, d_upper, coef, e0, lo, hi, feature_weight):
     batch, which XLA on CPU vectorises (the moves' m² price comparisons cost about twice
     as much)."""
     m = coef.shape[0]
-    start, _, _, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
+    start, _, _, _, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
     # Coordinates without room have capacity 0 and then cost nothing: price 0, not +inf.
     price = [jnp.where(capacity[j] > 0, price[j], 0.0) for j in range(m)]
     capacity = list(capacity)
@@ -114,11 +114,13 @@ def _sorting_network(m: int):
 class _Knapsack(NamedTuple):
     """A fractional knapsack per coordinate (lists of m arrays): its start (the box point
     nearest the state), its coefficient signed to move the output towards the interval,
-    that coefficient's size, its capacity (output moved within the box's room) and its
-    price per unit of output (+inf without room); and the shortfall at the start."""
+    that coefficient's size (and where 0, 1: a safe divisor), its capacity (output moved
+    within the box's room) and its price per unit of output (+inf without room); and the
+    shortfall at the start."""
     start: list
     toward: list
     slope: list
+    safe_slope: list
     capacity: list
     price: list
     shortfall: jax.Array
@@ -138,7 +140,7 @@ def _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight) -> _Knap
     capacity = [jnp.where(slope[j] > 0, slope[j] * room[j], 0.0) for j in range(m)]
     safe_slope = [jnp.where(sl > 0, sl, 1.0) for sl in slope]
     price = [jnp.where(capacity[j] > 0, feature_weight[j] / safe_slope[j], jnp.inf) for j in range(m)]
-    return _Knapsack(d0, c, slope, capacity, price, shortfall)
+    return _Knapsack(d0, c, slope, safe_slope, capacity, price, shortfall)
 
 
 def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=None):
@@ -148,8 +150,8 @@ def _knapsack_moves(d_lower, d_upper, coef, e0, lo, hi, feature_weight, allowed=
     Features first: d_lower, d_upper, coef (m, ...), e0, lo, hi (...). Returns the move per
     coordinate (a list of m (...) arrays) and whether it meets [lo, hi] (...)."""
     m = coef.shape[0]
-    d0, c, slope, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
-    safe_slope = [jnp.where(sl > 0, sl, 1.0) for sl in slope]
+    d0, c, slope, safe_slope, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi,
+                                                                           feature_weight)
     cap = capacity if allowed is None else [jnp.where(allowed[j], capacity[j], 0.0) for j in range(m)]
     moves = []
     for j in range(m):
