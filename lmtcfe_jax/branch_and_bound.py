@@ -18,7 +18,7 @@ from lmtcfe_jax.ordering import box_distance, tree_order_key
 from lmtcfe_jax.problem import (Constraints, LeafProblem, Weights, box_offsets, feasible_box, feasible_box_offsets,
                                 input_boxes, leaf_problem,
                                 lower_bounds, matvec, objective, refined_lower_bound)
-from lmtcfe_jax.solve import output_bounds_met, solve_leaf, subset_enumeration
+from lmtcfe_jax.solve import convex_target_lanes, output_bounds_met, solve_leaf, subset_enumeration
 
 FEASIBILITY_TOLERANCE = 1e-4   # a counterfactual's feasibility residual at most this
 # Refined bounds: pairs refined per step, in solve slots (refining one costs a fraction of
@@ -296,6 +296,9 @@ def lanes_leaf_solver(options: ExplainOptions, cons: Constraints):
     elif options.target_band and not options.sparse:
         # Worked lanes last: vmapping the one-lane LP ran as gathers and scatters per lane.
         return lambda sub, wts, curvature: solve_band_lps(sub, wts)[0]
+    elif (options.mode == "target" and not options.target_band and cons.output_lower.shape[0] > 1
+          and not (options.sparse or options.output_bounded or options.feasibility is not None)):
+        return lambda sub, wts, curvature: convex_target_lanes(sub, wts, curvature, options.solver)
     elif options.target_band and cons.input_lower.shape[0] <= options.solver.max_subset_dim:
         # Exact L0: the exact LP per support.
         one = lambda sub, wts, curvature: subset_enumeration(sub, wts, lambda q: solve_band_lp(q, wts)[0])

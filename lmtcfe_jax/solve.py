@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lmtcfe_jax.compilation import ordered_sum
+from lmtcfe_jax.compilation import ordered_sum, sum_in_order
 from lmtcfe_jax.problem import LeafProblem, Weights, matvec, objective, single_output_move
 
 
@@ -185,6 +185,43 @@ def subset_enumeration(p: LeafProblem, wts: Weights, solve) -> jax.Array:
 
     x_all, j_all = jax.vmap(restricted)(masks)
     return x_all[jnp.argmin(j_all)]
+
+
+def convex_target_lanes(p: LeafProblem, wts: Weights, curvature: jax.Array, opts: SolverOptions) -> jax.Array:
+    """:func:`solve_leaf` of convex target problems (no output bounds, L0 or feasibility
+    projection) over lanes: p and curvature (P, ...) -> (P, m). FISTA from the box point
+    nearest x with the lanes on the last axis, then the active set per lane. Vmapped one
+    lane at a time, each FISTA step's (n, m) products ran as small-axis loops and
+    transposes (two fifths of docking-size target mode's time)."""
+    m, n = p.x.shape[1], p.e0.shape[1]
+    coef = jnp.moveaxis(p.coef, 0, -1)                                   # (n, m, P)
+    e0 = p.e0.T                                                          # (n, P)
+    d_lower, d_upper = (p.lower - p.x).T, (p.upper - p.x).T              # (m, P)
+    step = 1.0 / (2 * jnp.abs(wts.quadratic) * curvature + 1e-12)       # (P,)
+    gain = 2 * wts.quadratic * wts.output
+    lane_wts = wts._replace(feature=wts.feature[:, None], change_tol=wts.change_tol[:, None])
+
+    def grad(y):
+        e = e0 + sum_in_order(coef[:, j] * y[j] for j in range(m))       # (n, P)
+        g_e = [gain[i] * e[i] for i in range(n)]
+        return jnp.stack([sum_in_order(coef[i, j] * g_e[i] for i in range(n)) for j in range(m)])
+
+    def body(_, state):
+        d, y, t = state
+        d_new = _prox(y - step * grad(y), step, lane_wts, 0.0, d_lower, d_upper)
+        t_new = (1 + jnp.sqrt(1 + 4 * t * t)) / 2
+        # Adaptive restart (O'Donoghue & Candes) when the step goes uphill.
+        restart = sum_in_order((y - d_new) * (d_new - d)) > 0
+        momentum = jnp.where(restart | (wts.quadratic <= 0), 0.0, (t - 1) / t_new)
+        return d_new, d_new + momentum * (d_new - d), jnp.where(restart, 1.0, t_new)
+
+    start = jnp.clip(0.0, d_lower, d_upper)
+    d, _, _ = jax.lax.fori_loop(0, opts.iterations, body, (start, start, jnp.ones_like(step)))
+    x_new = _snap(p, wts, d.T)
+    if not opts.active_set_iterations:
+        return x_new
+    finish = jax.vmap(active_set, (0, None, 0, None, None))
+    return jnp.where(wts.quadratic > 0, finish(p, wts, x_new, False, opts.active_set_iterations), x_new)
 
 
 def _prox(z, step, wts: Weights, sparsity, d_lower, d_upper):

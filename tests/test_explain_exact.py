@@ -539,6 +539,39 @@ def test_active_set_reaches_the_float64_optimum_of_ill_conditioned_leaves(leaf):
     assert found >= exact.value * (1 - 1e-5), (found, exact.value)   # the same problem in both
 
 
+def test_convex_target_lanes_equal_the_one_lane_solver():
+    """Target mode's lanes-last solver (explain's, several outputs) gives each lane what
+    solve_leaf gives it alone (the same FISTA steps and active set), whatever the lanes
+    beside it; the ill-conditioned docking leaves among them."""
+    from lmtcfe_jax.problem import LeafProblem, Weights, objective
+    from lmtcfe_jax.solve import SolverOptions, convex_target_lanes, leaf_curvature, solve_leaf
+
+    rng = np.random.default_rng(3)
+    P, m, n = 48, 8, 5
+    x = rng.normal(size=(P, m))
+    lower = x - rng.uniform(-0.5, 2.0, size=(P, m))
+    upper = lower + rng.uniform(0.1, 3.0, size=(P, m))
+    upper[::7, 2] = np.inf   # open sides as unbounded inputs give
+    case = dict(x=x, lower=lower, upper=upper, coef=rng.normal(size=(P, n, m)) * rng.uniform(0.1, 5, size=(P, n, 1)),
+                e0=rng.normal(size=(P, n)) * 3)
+    for i, leaf in enumerate(_ILL_CONDITIONED_LEAVES):
+        for k, a in leaf.items():
+            case[k][i] = a
+    p = LeafProblem(**{k: jnp.asarray(a, jnp.float32) for k, a in case.items()}, e_lower=jnp.full((P, n), -jnp.inf),
+                    e_upper=jnp.full((P, n), jnp.inf), feasible=jnp.ones(P, bool))
+    w, v = (jnp.asarray(_DOCKING_WEIGHTS[k], jnp.float32) for k in ("feature", "output"))
+    wts = Weights(w, v, 1e-6 / w, jnp.float32(10.0), jnp.float32(0.0))
+    curvature = leaf_curvature(p.coef, wts.output)
+    opts = SolverOptions()
+    lanes = np.asarray(convex_target_lanes(p, wts, curvature, opts))
+    one = np.asarray(jax.vmap(lambda q, c: solve_leaf(q, wts, c, opts, False, False, False))(p, curvature))
+    j_lanes, j_one = (np.asarray(jax.vmap(objective, (0, 0, None))(p, jnp.asarray(a), wts)) for a in (lanes, one))
+    np.testing.assert_allclose(j_lanes, j_one, rtol=1e-6)
+    np.testing.assert_allclose(lanes, one, rtol=1e-5, atol=1e-5)
+    first = jax.tree.map(lambda a: a[:5], p)
+    np.testing.assert_array_equal(np.asarray(convex_target_lanes(first, wts, curvature[:5], opts)), lanes[:5])
+
+
 def test_lowest_picks_top_ks_column():
     """The exact path's leaf choice for k = 1 equals top_k's: the first of equal lowest
     bounds, column 0 where every bound is +inf."""
