@@ -1,5 +1,7 @@
 """How the library's programs are compiled: :func:`jit` is ``jax.jit`` with
-:data:`COMPILER_OPTIONS` where the call is a program of its own.
+:data:`COMPILER_OPTIONS` where the call is a program of its own; and the elementwise
+building blocks (sums in a fixed order, sorting networks) that XLA on CPU vectorises over
+a batch without making a state's bits depend on it.
 
 jax 0.10 to 0.12 on CPU hand small reductions (a leaf's output over its 6 or 8 features,
 for 312 leaves of each state) to YNNPACK fusions, which run them far slower than XLA's own
@@ -52,3 +54,35 @@ def sum_in_order(terms):
     for t in terms:
         total = total + t
     return total
+
+
+def sorting_network(m: int):
+    """Batcher's odd-even merge sort of m items as compare-exchange pairs (a, b), a < b
+    (those past the last item dropped: as if padded with +inf)."""
+    size = 1
+    while size < m:
+        size *= 2
+    pairs = []
+    p = 1
+    while p < size:
+        k = p
+        while k >= 1:
+            for j in range(k % p, size - k, 2 * k):
+                for i in range(min(k, size - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return [(a, b) for a, b in pairs if b < m]
+
+
+def sort_pairs(keys: list, values: list):
+    """``keys`` (a list of arrays) sorted elementwise, ascending, by :func:`sorting_network`'s
+    compare-exchanges (min/max and selects, which XLA on CPU vectorises over the arrays),
+    each of ``values`` moved with its key: (keys, values), new lists."""
+    keys, values = list(keys), list(values)
+    for a, b in sorting_network(len(keys)):
+        ordered = keys[a] <= keys[b]
+        keys[a], keys[b] = jnp.minimum(keys[a], keys[b]), jnp.maximum(keys[a], keys[b])
+        values[a], values[b] = jnp.where(ordered, values[a], values[b]), jnp.where(ordered, values[b], values[a])
+    return keys, values

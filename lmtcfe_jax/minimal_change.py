@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lmtcfe_jax.batching import map_selected_chunks
-from lmtcfe_jax.compilation import ordered_sum, sum_in_order
+from lmtcfe_jax.compilation import ordered_sum, sort_pairs, sum_in_order
 from lmtcfe_jax.problem import LeafProblem, Weights
 
 MAX_SUBSET_DIM = 10   # with L0: 2^m supports enumerated per leaf problem
@@ -76,39 +76,13 @@ def knapsack_costs(d_lower, d_upper, coef, e0, lo, hi, feature_weight):
     m = coef.shape[0]
     start, _, _, _, capacity, price, shortfall = _knapsack_setup(d_lower, d_upper, coef, e0, lo, hi, feature_weight)
     # Coordinates without room have capacity 0 and then cost nothing: price 0, not +inf.
-    price = [jnp.where(capacity[j] > 0, price[j], 0.0) for j in range(m)]
-    capacity = list(capacity)
-    for a, b in _sorting_network(m):
-        ordered = price[a] <= price[b]
-        price[a], price[b] = jnp.minimum(price[a], price[b]), jnp.maximum(price[a], price[b])
-        capacity[a], capacity[b] = (jnp.where(ordered, capacity[a], capacity[b]),
-                                    jnp.where(ordered, capacity[b], capacity[a]))
+    price, capacity = sort_pairs([jnp.where(capacity[j] > 0, price[j], 0.0) for j in range(m)], capacity)
     filled, extra = 0.0, 0.0
     for p, c in zip(price, capacity):
         extra = extra + p * jnp.clip(shortfall - filled, 0.0, c)
         filled = filled + c
     reach = sum_in_order(feature_weight[j] * jnp.abs(start[j]) for j in range(m))
     return jnp.where((filled >= shortfall) & (lo <= hi), reach + extra, jnp.inf)
-
-
-def _sorting_network(m: int):
-    """Batcher's odd-even merge sort of m items as compare-exchange pairs (a, b), a < b
-    (those past the last item dropped: as if padded with +inf)."""
-    size = 1
-    while size < m:
-        size *= 2
-    pairs = []
-    p = 1
-    while p < size:
-        k = p
-        while k >= 1:
-            for j in range(k % p, size - k, 2 * k):
-                for i in range(min(k, size - j - k)):
-                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
-                        pairs.append((i + j, i + j + k))
-            k //= 2
-        p *= 2
-    return [(a, b) for a, b in pairs if b < m]
 
 
 class _Knapsack(NamedTuple):

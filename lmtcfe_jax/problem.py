@@ -28,7 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.compilation import ordered_sum
+from lmtcfe_jax.compilation import ordered_sum, sort_pairs, sum_in_order
 from lmtcfe_jax.tree import FlatTree
 
 CHANGE_TOLERANCE = 1e-6  # in feature scales
@@ -301,11 +301,38 @@ def _projected_bound(xs, rs, lower, upper, coef, intercept, moved, wts):
 
 def _one_output_minimum(e_u, c_u, d_lower, d_upper, wts):
     """min over the box of sum_j w_j |d_j| + q (e_u + c_u.d)^2, exactly, in the layout of
-    :func:`single_output_move`: e_u (..., P), c_u, d_lower, d_upper (..., m, P) -> (..., P)."""
-    w = wts.feature[:, None]
-    d = jnp.clip(single_output_move(e_u, c_u, d_lower, d_upper, w, wts.quadratic), d_lower, d_upper)
-    e = e_u + jnp.sum(c_u * d, axis=-2)
-    return jnp.sum(w * jnp.abs(d), axis=-2) + wts.quadratic * e * e
+    :func:`single_output_move`: e_u (..., P), c_u, d_lower, d_upper (..., m, P) -> (..., P).
+
+    Computed without the minimiser: from d0, the box point nearest 0 (every move
+    beyond it costs w_j per unit), the coordinates fill the residual in order of price
+    w_j/|c_j| (a sorting network, not single_output_move's m^2 comparisons), each until
+    its price meets the marginal gain 2 q |residual left|: those used before it have
+    moved the residual by their whole room."""
+    m = c_u.shape[-2]
+    w = wts.feature
+    c = [c_u[..., j, :] for j in range(m)]
+    d0 = [jnp.clip(0.0, d_lower[..., j, :], d_upper[..., j, :]) for j in range(m)]
+    residual = e_u + sum_in_order(c[j] * d0[j] for j in range(m))
+    size = jnp.abs(residual)
+    room, price = [], []
+    for j in range(m):
+        towards = -jnp.sign(residual) * jnp.sign(c[j])
+        room_j = jnp.where(towards > 0, d_upper[..., j, :] - d0[j], d0[j] - d_lower[..., j, :]) * jnp.abs(c[j])
+        room_j = jnp.where(c[j] != 0, room_j, 0.0)
+        room.append(room_j)
+        # Without room a coordinate costs nothing: price 0, never +inf times 0.
+        price.append(jnp.where(room_j > 0, w[j] / jnp.where(c[j] != 0, jnp.abs(c[j]), 1.0), 0.0))
+    price, room = sort_pairs(price, room)
+    slope = 2 * wts.quadratic
+    safe_slope = jnp.where(slope > 0, slope, 1.0)
+    filled, moved, cost = 0.0, 0.0, sum_in_order(w[j] * jnp.abs(d0[j]) for j in range(m))
+    for p_k, room_k in zip(price, room):
+        stop = jnp.where(slope > 0, size - p_k / safe_slope, -jnp.inf)   # where p_k meets the gain
+        used = jnp.clip(stop - filled, 0.0, room_k)
+        cost = cost + p_k * used
+        filled, moved = filled + room_k, moved + used
+    left = size - moved
+    return cost + wts.quadratic * left * left
 
 
 def refined_lower_bound(p: LeafProblem, wts: Weights, sweeps: int) -> jax.Array:

@@ -539,6 +539,31 @@ def test_active_set_reaches_the_float64_optimum_of_ill_conditioned_leaves(leaf):
     assert found >= exact.value * (1 - 1e-5), (found, exact.value)   # the same problem in both
 
 
+def test_one_output_minimum_is_the_value_at_the_exact_minimiser():
+    """The projected bound's closed form (prices sorted by a network) equals J at
+    single_output_move's minimiser, with open sides, zero coefficients and x outside the
+    box."""
+    from lmtcfe_jax.problem import Weights, _one_output_minimum, single_output_move
+
+    rng = np.random.default_rng(5)
+    m, P = 8, 4000
+    d_lower = rng.uniform(-2, 1, size=(m, P))
+    d_upper = d_lower + rng.uniform(0, 3, size=(m, P))
+    d_upper[1, ::5] = np.inf
+    d_lower[2, ::3] = -np.inf
+    c = rng.normal(size=(m, P)) * (rng.uniform(size=(m, P)) > 0.2)
+    e0 = rng.normal(size=P) * 4
+    w = rng.uniform(0.1, 2, size=m)
+    wts = Weights(jnp.asarray(w, jnp.float32), jnp.ones(1, jnp.float32), jnp.full(m, 1e-6, jnp.float32),
+                  jnp.float32(3.0), jnp.float32(0.0))
+    args = [jnp.asarray(a, jnp.float32) for a in (e0, c, d_lower, d_upper)]
+    value = np.asarray(_one_output_minimum(*args, wts), np.float64)
+    d = np.asarray(single_output_move(*args, wts.feature[:, None], wts.quadratic), np.float64)
+    d = np.clip(d, d_lower, d_upper)
+    at_minimiser = np.sum(w[:, None] * np.abs(d), axis=0) + 3.0 * (e0 + np.sum(c * d, axis=0)) ** 2
+    np.testing.assert_allclose(value, at_minimiser, rtol=2e-5, atol=1e-5)
+
+
 def test_convex_target_lanes_equal_the_one_lane_solver():
     """Target mode's lanes-last solver (explain's, several outputs) gives each lane what
     solve_leaf gives it alone (the same FISTA steps and active set), whatever the lanes

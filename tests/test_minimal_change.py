@@ -507,10 +507,10 @@ def test_the_sorting_network_sorts_every_order():
     """Batcher's network for m items sorts every 0-1 sequence (so, every sequence)."""
     import itertools
 
-    from lmtcfe_jax.minimal_change import _sorting_network
+    from lmtcfe_jax.compilation import sorting_network
     for m in range(1, 11):
         for bits in itertools.product([0, 1], repeat=m):
             values = list(bits)
-            for a, b in _sorting_network(m):
+            for a, b in sorting_network(m):
                 values[a], values[b] = min(values[a], values[b]), max(values[a], values[b])
             assert values == sorted(bits), m
