@@ -21,7 +21,13 @@ tree baked in as a constant runs faster, and would flatter the parts):
   without the active set (``first_order``);
 * with several outputs, ``leaves_open_after_refinement_mean``: the open leaves still open
   after the branch and bound's refined bound (those it solves), and ``refine_us_per_lane_256``;
-* ``black_box_ms``: one call of the policy on the batch.
+* ``black_box_ms``: one call of the policy on the batch;
+* ``native``: the search as explain runs it on the CPU, in the native kernel
+  (:mod:`lmtcfe_jax.native`): ``search_us_per_state`` (the kernel alone, all threads),
+  ``bounds_us_per_state`` (its interval-bound pass over every leaf), and per state the
+  leaves whose bound it refined at the nearest box point, refined again after coordinate
+  descent, and solved (means); ``explain_pure_jax_ms`` is the whole call with the
+  pure-JAX search (``SolverOptions(native=False)``), whose parts the fields above time.
 
 Prints one JSON line per application and writes them to benchmarks/results/breakdown.json.
 """
@@ -45,7 +51,7 @@ import numpy as np
 
 from benchmarks.compare import application
 from benchmarks.provenance import library_info, load_average, peak_fp32_gflops
-from lmtcfe_jax import explain
+from lmtcfe_jax import explain, native
 from lmtcfe_jax.compilation import COMPILER_OPTIONS, jit
 from lmtcfe_jax.options import auto_state_chunk
 from lmtcfe_jax.problem import Constraints, Weights, feasible_box, leaf_problem, lower_bounds, refined_lower_bound
@@ -147,6 +153,8 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
         tighter = np.asarray(refine(tree, states, targets, jnp.asarray(pair_state), jnp.asarray(pair_leaf)))
         still_open = tighter < np.asarray(best)[pair_state] * (1 + 1e-6) + 1e-12
         refined["leaves_open_after_refinement_mean"] = round(float(still_open.sum() / usable), 2)
+    kernel = native_breakdown(tree, states, targets, cons, wts, repeats) if native.available() else None
+    pure_jax_ms = median_ms(lambda: call(solver=SolverOptions(native=False)).objective, repeats)
     record = {
         "benchmark": "breakdown", "application": name, "states": num_states, "beta": beta,
         "leaves": L, "features": m, "outputs": n, "state_chunk": chunk,
@@ -157,12 +165,25 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
         "machine_peak_fp32": peak,
         "bounds_share_of_peak": (round(bounds_gflops / peak["peak_gflops"], 4) if peak["peak_gflops"] else None),
         "leaves_open_mean": round(float(open_count.mean()), 2), "leaves_open_max": int(open_count.max()),
-        "solve_us_per_lane": solves, **refined,
+        "solve_us_per_lane": solves, **refined, "native": kernel, "explain_pure_jax_ms": round(pure_jax_ms, 2),
         "black_box_ms": round(median_ms(lambda: app.black_box(states), repeats), 3),
         "load_average": load_average(), "library": library_info(),
         "device": jax.devices()[0].device_kind, "devices": jax.device_count(), "machine": platform.machine(),
     }
     return record
+
+
+def native_breakdown(tree, states, targets, cons, wts, repeats) -> dict:
+    """The native kernel's search alone, and its interval-bound pass alone (µs per state),
+    with the leaves it refines and solves per state."""
+    S = states.shape[0]
+    search = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1))
+    bounds = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1, bounds_only=True))
+    counts = np.asarray(search(states, targets)[4]).mean(axis=0)
+    return {"search_us_per_state": round(1e3 * median_ms(lambda: search(states, targets), repeats) / S, 2),
+            "bounds_us_per_state": round(1e3 * median_ms(lambda: bounds(states, targets), repeats) / S, 2),
+            "refined_at_nearest_point_mean": round(float(counts[0]), 2),
+            "refined_after_descent_mean": round(float(counts[1]), 2), "solved_mean": round(float(counts[2]), 2)}
 
 
 def main(argv=None):

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from lmtcfe_jax.batching import MIN_ROWS, map_chunks, pad_rows
+from lmtcfe_jax import native
 from lmtcfe_jax.branch_and_bound import branch_and_bound
 from lmtcfe_jax.compilation import jit
 from lmtcfe_jax.correction import CORRECTION_CHUNK, TARGET_CHUNK, black_box_at, call_black_box, confirm, correct, requirement_miss
@@ -259,9 +260,12 @@ def _pipeline(tree, states, target, cons, feature_scale, output_scale, quadratic
     x, r = _searched_rows(tree, states, r, in_range)
     state_leaf = tree.apply(x)
     j_self = _objective_at_state(tree, x, r, state_leaf, wts, quadratic, options.contrast)
-    search = functools.partial(branch_and_bound, tree, cons=cons, wts=wts,
-                               curvature=leaf_curvature(tree.coef, wts.output), options=options)
-    x_cf, leaf, obj, any_feasible = map_chunks(search, (x, r, state_leaf, j_self), options.state_chunk)
+    if native.applies(options, tree):
+        x_cf, leaf, obj, any_feasible, _ = native.target_search(tree, x, r, cons, wts, options.num_explanations)
+    else:
+        search = functools.partial(branch_and_bound, tree, cons=cons, wts=wts,
+                                   curvature=leaf_curvature(tree.coef, wts.output), options=options)
+        x_cf, leaf, obj, any_feasible = map_chunks(search, (x, r, state_leaf, j_self), options.state_chunk)
     valid = jnp.isfinite(obj) & in_range[:, None]
     status = _status(valid, finite, in_range, any_feasible, options.mode)
     y_cf_bb = None if options.black_box is None else black_box_at(options.black_box, x_cf, valid, x, tree.num_outputs)

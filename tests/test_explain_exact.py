@@ -28,6 +28,7 @@ import pytest
 
 import reference as R
 from conftest import explain_or_skip, random_states, random_tree, tree_prediction
+from lmtcfe_jax.solve import SolverOptions
 
 NUM_STATES = 200
 TOL = 1e-4        # J tolerance, relative to 1 + |J*|
@@ -227,6 +228,9 @@ CONFIGS = {
         output_bounds="target", sparsity=0.2, immutable=[2])),
     "target-scales": (17, 4, 1, 20, "target", dict(
         feature_scale="half", output_scale="double", beta=0.5)),
+    # Target mode's pure-JAX search, which the native kernel replaces on the CPU.
+    "target-basic-pure-jax": (11, 3, 2, 16, "target", dict(solver=SolverOptions(native=False))),
+    "target-immutable-pure-jax": (13, 4, 2, 24, "target", dict(immutable=[0, 2], solver=SolverOptions(native=False))),
 }
 
 
@@ -258,7 +262,7 @@ class Case:
         else:
             self.T, self.R = None, self.Y
         self.kw = kw
-        self.prob = R.make_problem(tree, mode=mode, **kw)
+        self.prob = R.make_problem(tree, mode=mode, **{k: v for k, v in kw.items() if k != "solver"})
         self.J_leaf, self.x_leaf = R.leaf_optima(self.prob, self.S, self.R)
         self.J_star = self.J_leaf.min(axis=1)
         self.order = R.tree_order(tree, self.leaf_a)
@@ -690,14 +694,17 @@ def test_target_mode_with_unbounded_inputs(n):
 
 def test_refined_bounds_leave_the_branch_and_bound_exact():
     """Target mode with several outputs refines open leaves' bounds before solving them:
-    the same optima as without refinement (k = 2) on an 8-input, 5-output tree."""
+    the same optima as without refinement (k = 2) on an 8-input, 5-output tree; and the
+    native kernel's (its own lazily refined bounds, float64 solves) the same again."""
     from lmtcfe_jax import SolverOptions, explain
 
     tree, _ = random_tree(7, m=8, n=5, num_leaves=48)
     states = random_states(tree, 96, 3)
     target = np.asarray(tree.predict(states)) + np.random.default_rng(3).normal(size=(96, 5)).astype(np.float32)
     kw = dict(mode="target", target=target, beta=4.0, num_explanations=2)
-    refined = explain(tree, states, **kw)
-    plain = explain(tree, states, **kw, solver=SolverOptions(refine_sweeps=0))
+    refined = explain(tree, states, **kw, solver=SolverOptions(native=False))
+    plain = explain(tree, states, **kw, solver=SolverOptions(refine_sweeps=0, native=False))
+    kernel = explain(tree, states, **kw)
     assert np.isfinite(np.asarray(plain.objective)).all()
     np.testing.assert_allclose(np.asarray(refined.objective), np.asarray(plain.objective), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(kernel.objective), np.asarray(plain.objective), rtol=1e-5, atol=1e-6)

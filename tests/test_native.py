@@ -1,0 +1,108 @@
+"""The native kernel of target mode's search (lmtcfe_jax.native) against the pure-JAX
+search it replaces on the CPU: built and used where it applies, the same optima (J never
+above the pure-JAX search's, which the exactness tests hold to float64 references), the
+same statuses, and a state's result independent of its batch and of the threads."""
+
+from __future__ import annotations
+
+import inspect
+
+import jax
+import numpy as np
+import pytest
+
+from lmtcfe_jax import explain, native, policies
+from lmtcfe_jax.solve import SolverOptions
+from lmtcfe_jax.validation import checked_inputs
+
+from conftest import random_states, random_tree
+
+PURE_JAX = SolverOptions(native=False)
+
+
+def _docking_problem(count, seed=0):
+    tree, _ = policies.load_surrogate("docking")
+    states = random_states(tree, count, seed)
+    rng = np.random.default_rng(seed)
+    y = np.asarray(tree.predict(states))
+    target = (y + rng.normal(size=y.shape) * np.asarray(tree.output_scale)).astype(np.float32)
+    return tree, states, target
+
+
+def test_the_kernel_is_built_and_runs_target_mode_searches():
+    assert native.available(), "lmtcfe_jax._native was not built: `pip install -e .` needs a C compiler"
+    tree = random_tree(0, m=3, n=2, num_leaves=16)[0]
+    states = random_states(tree, 4, 1)
+    for kwargs, used in [(dict(mode="target", target=np.zeros(2)), True),
+                         (dict(mode="target", target=np.zeros(2), solver=PURE_JAX), False),
+                         (dict(mode="target", target=np.zeros(2), sparsity=0.1), False),
+                         (dict(mode="target", target=np.zeros(2), candidates=4), False),
+                         (dict(mode="contrast"), False)]:
+        _, options = checked_inputs(tree, states, **{**_defaults(), **kwargs})
+        assert native.applies(options, tree) == used, kwargs
+
+
+def _defaults():
+    """explain()'s defaults of the arguments checked_inputs takes."""
+    accepted = inspect.signature(checked_inputs).parameters
+    return {k: p.default for k, p in inspect.signature(explain).parameters.items()
+            if k in accepted and p.default is not inspect.Parameter.empty}
+
+
+@pytest.mark.parametrize("beta, immutable, k", [(10.0, None, 1), (1.0, [2, 5], 3)])
+def test_the_kernel_finds_the_pure_jax_searchs_optimum_on_the_docking_tree(beta, immutable, k):
+    tree, states, target = _docking_problem(512)
+    kwargs = dict(mode="target", target=target, beta=beta, immutable=immutable, num_explanations=k)
+    fast, reference = explain(tree, states, **kwargs), explain(tree, states, solver=PURE_JAX, **kwargs)
+    np.testing.assert_array_equal(np.asarray(fast.status), np.asarray(reference.status))
+    j_fast, j_ref = _objective64(tree, states, target, fast, beta), _objective64(tree, states, target, reference, beta)
+    finite = np.isfinite(j_ref)
+    np.testing.assert_array_equal(np.isfinite(j_fast), finite)
+    # float64 leaf solves: never above the float32 search's J (in float64) beyond its
+    # rounding, and equal to it almost everywhere; the reported J is J at x_cf.
+    assert np.all(j_fast[finite] <= j_ref[finite] + 1e-6 * (1 + np.abs(j_ref[finite])))
+    assert np.mean(np.abs(j_fast - j_ref)[finite] <= 1e-5 * (1 + np.abs(j_ref[finite]))) >= 0.99
+    np.testing.assert_allclose(np.asarray(fast.objective)[finite], j_fast[finite], rtol=1e-6)
+    x_cf, leaf = np.asarray(fast.x_cf), np.asarray(fast.leaf)
+    valid = np.asarray(fast.valid)
+    np.testing.assert_array_equal(np.asarray(tree.apply(x_cf[valid])), leaf[valid])
+    if immutable is not None:
+        np.testing.assert_array_equal(x_cf[valid][:, immutable],
+                                      np.broadcast_to(states[:, None], x_cf.shape)[valid][:, immutable])
+    if k > 1:   # best first, in distinct leaves
+        assert np.all(np.diff(np.where(np.isfinite(j_fast), j_fast, np.inf), axis=1) >= 0)
+        assert all(len(set(row[row >= 0])) == (row >= 0).sum() for row in leaf)
+
+
+def _objective64(tree, states, target, result, beta):
+    """J of each explanation at its x_cf in its leaf, in float64: (B, k), +inf in empty slots."""
+    x_cf, leaf = np.asarray(result.x_cf, np.float64), np.maximum(np.asarray(result.leaf), 0)
+    coef, intercept = np.asarray(tree.coef, np.float64)[leaf], np.asarray(tree.intercept, np.float64)[leaf]
+    e = np.einsum("bknm,bkm->bkn", coef, x_cf) + intercept - np.asarray(target, np.float64)[:, None]
+    w, v = 1 / np.asarray(tree.feature_scale, np.float64), 1 / np.asarray(tree.output_scale, np.float64) ** 2
+    j = np.sum(w * np.abs(x_cf - np.asarray(states, np.float64)[:, None]), axis=-1) + beta * np.sum(v * e * e, axis=-1)
+    return np.where(np.asarray(result.valid), j, np.inf)
+
+
+def test_a_states_result_depends_on_nothing_but_the_state():
+    tree, states, target = _docking_problem(600, seed=3)
+    whole = explain(tree, states, mode="target", target=target)
+    part = explain(tree, states[100:137], mode="target", target=target[100:137])
+    for field in ("x_cf", "objective", "leaf", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(part, field)), np.asarray(getattr(whole, field))[100:137])
+    again = jax.jit(lambda s, t: explain(tree, s, mode="target", target=t))(states, target)
+    np.testing.assert_array_equal(np.asarray(again.x_cf), np.asarray(whole.x_cf))
+
+
+def test_open_input_bounds_and_vmap():
+    tree, states, target = _docking_problem(64, seed=5)
+    m = states.shape[1]
+    kwargs = dict(mode="target", target=target, input_bounds=(np.full(m, -np.inf), np.full(m, np.inf)))
+    fast, reference = explain(tree, states, **kwargs), explain(tree, states, solver=PURE_JAX, **kwargs)
+    j_fast, j_ref = (_objective64(tree, states, target, e, 1.0)[:, 0] for e in (fast, reference))
+    assert np.all(np.isfinite(j_fast))
+    assert np.all(j_fast <= j_ref + 1e-6 * (1 + np.abs(j_ref)))
+    bounds = kwargs["input_bounds"]
+    halves = jax.vmap(lambda s, t: explain(tree, s, mode="target", target=t, input_bounds=bounds).objective)(
+        states.reshape(2, 32, m), target.reshape(2, 32, -1))
+    np.testing.assert_array_equal(np.asarray(halves).reshape(64, -1), np.asarray(fast.objective))
