@@ -88,3 +88,7 @@ def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
     for r in records.values():
         assert r["states"] == 64 and r["explain_ms"] > 0 and r["bounds_ms"] > 0 and r["bounds_gflops_achieved"] > 0
         assert set(r["solve_us_per_lane"]) == {f"{k}_{n}" for k in ("whole", "first_order") for n in (64, 1024)}
+        # The native kernel: every leaf it solves had its bound refined twice first.
+        kernel = r["native"]
+        assert kernel["search_us_per_state"] > 0 and kernel["bounds_us_per_state"] > 0
+        assert kernel["refined_at_nearest_point_mean"] >= kernel["refined_after_descent_mean"] >= kernel["solved_mean"] >= 1
