@@ -91,7 +91,8 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
     shapes = (jax.ShapeDtypeStruct((S, k, m), jnp.float32), jax.ShapeDtypeStruct((S, k), jnp.int32),
               jax.ShapeDtypeStruct((S, k), jnp.float32), jax.ShapeDtypeStruct((S,), jnp.bool_),
               jax.ShapeDtypeStruct((S, 3), jnp.int32))
-    threads = max(1, len(os.sched_getaffinity(0)) // jax.local_device_count())
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = max(1, cores // jax.local_device_count())
     host = lambda *a: _run(*a, k=k, threads=threads, bounds_only=bounds_only)
     return jax.pure_callback(host, shapes, x, r, lower, upper, tree.leaf_mask, tree.coef, tree.intercept,
                              wts.feature, wts.output, wts.change_tol, cons.immutable, wts.quadratic,
