@@ -40,6 +40,7 @@ typedef struct {
     double beta;
     /* per leaf, shared: */
     double *hessian;                    /* (L, m, m) 2 beta C^T V C */
+    double *descent_gain, *descent_shrink;  /* (L, m) coordinate descent's 2 beta / H_jj, w_j / H_jj (0: H_jj = 0) */
     double *out_low, *out_high;         /* (n, L) b + range of C x' over the box's mutable features */
     double *lowerT, *upperT;            /* (m, L) */
     double *closed;                     /* (L,) 0 for a real leaf whose mutable box is non-empty, else inf */
@@ -54,19 +55,19 @@ typedef struct {
     int bounds_only;                    /* stop after the interval bounds (to time them) */
 } Search;
 
-/* Lower Cholesky factor of the f x f matrix a (row-major, stride f) in place; 0 if not
-   positive definite. */
+/* Lower Cholesky factor of the f x f matrix a (row-major, stride f) in place, with the
+   inverse of each diagonal entry on the diagonal; 0 if not positive definite. */
 static int cholesky(double *a, int f) {
     for (int j = 0; j < f; j++) {
         double s = a[j * f + j];
         for (int p = 0; p < j; p++) s -= a[j * f + p] * a[j * f + p];
         if (!(s > 0)) return 0;
-        double d = sqrt(s);
-        a[j * f + j] = d;
+        double inverse = 1 / sqrt(s);   /* kept on the diagonal: the solves multiply */
+        a[j * f + j] = inverse;
         for (int i = j + 1; i < f; i++) {
             double t = a[i * f + j];
             for (int p = 0; p < j; p++) t -= a[i * f + p] * a[j * f + p];
-            a[i * f + j] = t / d;
+            a[i * f + j] = t * inverse;
         }
     }
     return 1;
@@ -77,12 +78,12 @@ static void cholesky_solve(const double *factor, int f, const double *b, double 
     for (int i = 0; i < f; i++) {
         double t = b[i];
         for (int p = 0; p < i; p++) t -= factor[i * f + p] * y[p];
-        y[i] = t / factor[i * f + i];
+        y[i] = t * factor[i * f + i];
     }
     for (int i = f - 1; i >= 0; i--) {
         double t = y[i];
         for (int p = i + 1; p < f; p++) t -= factor[p * f + i] * out[p];
-        out[i] = t / factor[i * f + i];
+        out[i] = t * factor[i * f + i];
     }
 }
 
@@ -90,6 +91,7 @@ static void cholesky_solve(const double *factor, int f, const double *b, double 
 typedef struct {
     const float *coef;        /* (n, m) */
     const double *hessian;    /* (m, m) */
+    const double *descent_gain, *descent_shrink;  /* (m,) */
     double dl[MAX_M], du[MAX_M], e0[MAX_N];
 } LeafProblem;
 
@@ -246,6 +248,11 @@ static void precompute_leaves(Search *s) {
                 for (int i = 0; i < n; i++) h += (double)c[i * m + a] * s->v[i] * c[i * m + b];
                 s->hessian[((size_t)l * m + a) * m + b] = 2 * s->beta * h;
             }
+        for (int j = 0; j < m; j++) {
+            double hjj = s->hessian[((size_t)l * m + j) * m + j];
+            s->descent_gain[(size_t)l * m + j] = hjj > 0 ? 2 * s->beta / hjj : 0;
+            s->descent_shrink[(size_t)l * m + j] = hjj > 0 ? s->w[j] / hjj : 0;
+        }
         for (int i = 0; i < n; i++) {
             double low = s->intercept[l * n + i], high = low;
             for (int j = 0; j < m; j++) {
@@ -268,6 +275,38 @@ static void precompute_leaves(Search *s) {
     }
 }
 
+/* (price, room) pairs in order of price: m <= 8 by a branch-free sorting network (the
+   prices' order is data-dependent: an insertion sort's branches mispredict), padded with
+   +inf prices of no room; larger m by insertion. Returns how many entries to read. */
+#define EXCHANGE(a, b)                                                        \
+    do {                                                                      \
+        double pa = price[a], pb = price[b], ra = room[a], rb = room[b];      \
+        int swap = pb < pa;                                                   \
+        price[a] = swap ? pb : pa; price[b] = swap ? pa : pb;                 \
+        room[a] = swap ? rb : ra; room[b] = swap ? ra : rb;                   \
+    } while (0)
+
+static int sort_by_price(double *price, double *room, int m) {
+    if (m <= 8) {
+        for (int j = m; j < 8; j++) { price[j] = INFINITY; room[j] = 0; }
+        EXCHANGE(0, 2); EXCHANGE(1, 3); EXCHANGE(4, 6); EXCHANGE(5, 7);
+        EXCHANGE(0, 4); EXCHANGE(1, 5); EXCHANGE(2, 6); EXCHANGE(3, 7);
+        EXCHANGE(0, 1); EXCHANGE(2, 3); EXCHANGE(4, 5); EXCHANGE(6, 7);
+        EXCHANGE(2, 4); EXCHANGE(3, 5);
+        EXCHANGE(1, 4); EXCHANGE(3, 6);
+        EXCHANGE(1, 2); EXCHANGE(3, 4); EXCHANGE(5, 6);
+        return m;
+    }
+    for (int j = 1; j < m; j++) {
+        double pj = price[j], rj = room[j];
+        int a = j;
+        while (a > 0 && price[a - 1] > pj) { price[a] = price[a - 1]; room[a] = room[a - 1]; a--; }
+        price[a] = pj;
+        room[a] = rj;
+    }
+    return m;
+}
+
 /* min over dl <= d <= du of sum_j w_j |d_j| + q (e_u + c_u . d)^2, exactly (q > 0). From d0,
    the box point nearest 0 (every move beyond it costs w_j per unit), the coordinates fill
    the residual in order of price w_j / |c_j|, each until its price meets the marginal gain
@@ -285,14 +324,12 @@ static double one_output_minimum(int m, const float *w, double e_u, const double
     for (int j = 0; j < m; j++) {
         double towards = (residual > 0 ? -1 : 1) * (c_u[j] > 0 ? 1 : -1);
         double rj = c_u[j] == 0 ? 0 : (towards > 0 ? du[j] - d0[j] : d0[j] - dl[j]) * fabs(c_u[j]);
-        double pj = rj > 0 ? w[j] / fabs(c_u[j]) : 0;
-        int a = j;  /* insertion by price */
-        while (a > 0 && price[a - 1] > pj) { price[a] = price[a - 1]; room[a] = room[a - 1]; a--; }
-        price[a] = pj;
-        room[a] = rj;
+        room[j] = rj;
+        price[j] = rj > 0 ? w[j] / fabs(c_u[j]) : 0;
     }
+    int count = sort_by_price(price, room, m);
     double filled = 0, moved = 0;
-    for (int a = 0; a < m && filled < size; a++) {
+    for (int a = 0; a < count; a++) {   /* past the residual's size, used is 0 */
         double used = MIN(MAX(size - price[a] / (2 * q) - filled, 0.0), room[a]);
         cost += price[a] * used;
         filled += room[a];
@@ -306,6 +343,8 @@ static void leaf_problem(const Search *s, int leaf, const float *x, const float 
     const int m = s->m, n = s->n;
     p->coef = s->coef + (size_t)leaf * n * m;
     p->hessian = s->hessian + (size_t)leaf * m * m;
+    p->descent_gain = s->descent_gain + (size_t)leaf * m;
+    p->descent_shrink = s->descent_shrink + (size_t)leaf * m;
     const float *lo = s->lower + (size_t)leaf * m, *hi = s->upper + (size_t)leaf * m;
     for (int j = 0; j < m; j++) {
         p->dl[j] = s->immutable[j] ? 0.0 : (double)lo[j] - x[j];
@@ -352,11 +391,10 @@ static void coordinate_descent(const Search *s, const LeafProblem *p, double *d,
     }
     for (int sweep = 0; sweep < sweeps; sweep++)
         for (int j = 0; j < m; j++) {
-            double hjj = p->hessian[j * m + j];
-            if (!(hjj > 0)) continue;
-            double g = 0;   /* d/dd_j of beta sum_i v_i e_i^2 */
+            if (p->descent_gain[j] == 0) continue;
+            double g = 0;   /* d/dd_j of sum_i v_i e_i^2 */
             for (int i = 0; i < n; i++) g += s->v[i] * p->coef[i * m + j] * e[i];
-            double free = d[j] - 2 * s->beta * g / hjj, shrink = s->w[j] / hjj;
+            double free = d[j] - p->descent_gain[j] * g, shrink = p->descent_shrink[j];
             double next = free > shrink ? free - shrink : free < -shrink ? free + shrink : 0.0;
             next = MIN(MAX(next, p->dl[j]), p->du[j]);
             double change = next - d[j];
@@ -366,16 +404,41 @@ static void coordinate_descent(const Search *s, const LeafProblem *p, double *d,
         }
 }
 
+/* One output: the exact minimiser of sum_j w_j |d_j| + beta v (e0 + c.d)^2 over the box
+   (the coordinates used in order of price, as in one_output_minimum): d (m,). */
+static void one_output_minimiser(const Search *s, const LeafProblem *p, double *d) {
+    const int m = s->m;
+    double price[MAX_M], room[MAX_M], towards[MAX_M], scale[MAX_M];
+    int order[MAX_M];
+    double residual = s->root_v[0] * p->e0[0];
+    for (int j = 0; j < m; j++) {
+        d[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
+        residual += s->root_v[0] * p->coef[j] * d[j];
+    }
+    const double size = fabs(residual);
+    for (int j = 0; j < m; j++) {
+        double c = s->root_v[0] * p->coef[j];
+        towards[j] = (residual > 0 ? -1 : 1) * (c > 0 ? 1 : -1);
+        scale[j] = fabs(c);
+        room[j] = c == 0 ? 0 : (towards[j] > 0 ? p->du[j] - d[j] : d[j] - p->dl[j]) * scale[j];
+        price[j] = room[j] > 0 ? s->w[j] / scale[j] : 0;
+        int a = j;   /* insertion by price: m is small where one output is explained */
+        while (a > 0 && price[order[a - 1]] > price[j]) { order[a] = order[a - 1]; a--; }
+        order[a] = j;
+    }
+    double filled = 0;
+    for (int a = 0; a < m; a++) {
+        int j = order[a];
+        double used = MIN(MAX(size - price[j] / (2 * s->beta) - filled, 0.0), room[j]);
+        if (used > 0) d[j] = MIN(MAX(d[j] + towards[j] * used / scale[j], p->dl[j]), p->du[j]);
+        filled += room[j];
+    }
+}
+
 /* A binary min-heap of (bound, leaf), ties to the lower leaf. */
 typedef struct { double bound; int leaf; } Entry;
 
 static int entry_less(Entry a, Entry b) { return a.bound < b.bound || (a.bound == b.bound && a.leaf < b.leaf); }
-
-static void heap_push(Entry *heap, int *size, Entry e) {
-    int i = (*size)++;
-    while (i > 0 && entry_less(e, heap[(i - 1) / 2])) { heap[i] = heap[(i - 1) / 2]; i = (i - 1) / 2; }
-    heap[i] = e;
-}
 
 static void sift_down(Entry *heap, int size, int i) {
     Entry e = heap[i];
@@ -478,11 +541,12 @@ static void search_state(const Search *s, int state, Scratch *w) {
     counts[0] = counts[1] = counts[2] = 0;
     LeafProblem p;
     while (size > 0 && w->heap[0].bound < best_exact[k - 1]) {
-        Entry top = heap_pop(w->heap, &size);
+        const Entry top = w->heap[0];
         const int leaf = top.leaf;
         double *start = w->start + (size_t)leaf * m;
         leaf_problem(s, leaf, x, r, &p);
-        if (w->tier[leaf] < 2) {
+        /* One output: the nearest-point bound is the leaf's optimum, solved in closed form. */
+        if (w->tier[leaf] < (n == 1 ? 1 : 2)) {
             if (w->tier[leaf] == 0) {
                 for (int j = 0; j < m; j++) start[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
             } else {
@@ -490,12 +554,18 @@ static void search_state(const Search *s, int state, Scratch *w) {
             }
             counts[w->tier[leaf]]++;
             w->tier[leaf]++;
-            heap_push(w->heap, &size, (Entry){MAX(top.bound, bound_along(s, &p, start) * SLACK), leaf});
+            w->heap[0].bound = MAX(top.bound, bound_along(s, &p, start) * SLACK);   /* it stays, maybe lower */
+            sift_down(w->heap, size, 0);
             continue;
         }
+        heap_pop(w->heap, &size);
         double d[MAX_M];
-        memcpy(d, start, sizeof(double) * m);
-        solve_leaf(s, &p, d);
+        if (n == 1) {
+            one_output_minimiser(s, &p, d);
+        } else {
+            memcpy(d, start, sizeof(double) * m);
+            solve_leaf(s, &p, d);
+        }
         counts[2]++;
         /* Round to float32 inside the box; features that barely moved stay at x. */
         float point[MAX_M];
@@ -567,10 +637,13 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     s.lowerT = malloc(sizeof(double) * (size_t)L * m);
     s.upperT = malloc(sizeof(double) * (size_t)L * m);
     s.closed = malloc(sizeof(double) * (size_t)L);
+    s.descent_gain = malloc(sizeof(double) * (size_t)L * m);
+    s.descent_shrink = malloc(sizeof(double) * (size_t)L * m);
     for (int j = 0; j < m; j++) s.any_immutable |= immutable[j] != 0;
     for (int i = 0; i < n; i++) s.root_v[i] = sqrt((double)v[i]);
     int status = 0;
-    if (!s.hessian || !s.out_low || !s.out_high || !s.lowerT || !s.upperT || !s.closed) {
+    if (!s.hessian || !s.out_low || !s.out_high || !s.lowerT || !s.upperT || !s.closed || !s.descent_gain
+        || !s.descent_shrink) {
         status = 2;
     } else {
         precompute_leaves(&s);
@@ -598,5 +671,7 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     free(s.lowerT);
     free(s.upperT);
     free(s.closed);
+    free(s.descent_gain);
+    free(s.descent_shrink);
     return status;
 }
