@@ -88,15 +88,17 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
     S, m = x.shape
     n, k = r.shape[1], num_explanations
     lower, upper = input_boxes(tree, cons)
-    shapes = (jax.ShapeDtypeStruct((S, k, m), jnp.float32), jax.ShapeDtypeStruct((S, k), jnp.int32),
-              jax.ShapeDtypeStruct((S, k), jnp.float32), jax.ShapeDtypeStruct((S,), jnp.bool_),
-              jax.ShapeDtypeStruct((S, 3), jnp.int32))
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     threads = max(1, cores // jax.local_device_count())
     host = lambda *a: _run(*a, k=k, threads=threads, bounds_only=bounds_only)
-    return jax.pure_callback(host, shapes, x, r, lower, upper, tree.leaf_mask, tree.coef, tree.intercept,
-                             wts.feature, wts.output, wts.change_tol, cons.immutable, wts.quadratic,
-                             vmap_method="sequential")
+    # One int32 array back (each array a callback returns costs a device_put: ~0.3 ms).
+    packed = jax.pure_callback(host, jax.ShapeDtypeStruct((S, k * m + 2 * k + 4), jnp.int32), x, r, lower, upper,
+                               tree.leaf_mask, tree.coef, tree.intercept, wts.feature, wts.output, wts.change_tol,
+                               cons.immutable, wts.quadratic, vmap_method="sequential")
+    as_float = lambda a: jax.lax.bitcast_convert_type(a, jnp.float32)
+    x_cf = as_float(packed[:, :k * m]).reshape(S, k, m)
+    leaf, objective = packed[:, k * m:k * m + k], as_float(packed[:, k * m + k:k * m + 2 * k])
+    return x_cf, leaf, objective, packed[:, k * m + 2 * k] != 0, packed[:, k * m + 2 * k + 1:]
 
 
 def _run(x, r, lower, upper, leaf_mask, coef, intercept, w, v, change_tol, immutable, beta, *, k, threads,
@@ -117,4 +119,5 @@ def _run(x, r, lower, upper, leaf_mask, coef, intercept, w, v, change_tol, immut
         raise RuntimeError(f"lmtcfe_jax native target search failed (status {status}: "
                            + (f"sizes out of range: m, n <= {MAX_FEATURES}, k <= {MAX_EXPLANATIONS}" if status == 1
                               else "out of memory") + ")")
-    return x_cf, leaf, objective, feasible.astype(bool), counts
+    return np.concatenate([x_cf.reshape(S, -1).view(np.int32), leaf, objective.view(np.int32),
+                           feasible[:, None].astype(np.int32), counts], axis=1)

@@ -44,6 +44,8 @@ typedef struct {
     double *out_low, *out_high;         /* (n, L) b + range of C x' over the box's mutable features */
     double *lowerT, *upperT;            /* (m, L) */
     double *closed;                     /* (L,) 0 for a real leaf whose mutable box is non-empty, else inf */
+    double *coefT, *interceptT;         /* (n, m, L), (n, L) */
+    double *axis_price;                 /* (n, L) min over mutable j of w_j / |V_i^1/2 C_ij| (inf: none) */
     int any_immutable;
     double root_v[MAX_N];               /* v_i^1/2 */
     /* outputs */
@@ -272,6 +274,16 @@ static void precompute_leaves(Search *s) {
             closed &= s->immutable[j] || s->lower[l * m + j] <= s->upper[l * m + j];
         }
         s->closed[l] = closed ? 0.0 : INFINITY;
+        for (int i = 0; i < n; i++) {
+            double price = INFINITY;
+            for (int j = 0; j < m; j++) {
+                double a = s->root_v[i] * fabs((double)c[i * m + j]);
+                s->coefT[((size_t)i * m + j) * L + l] = c[i * m + j];
+                if (!s->immutable[j] && a > 0) price = MIN(price, s->w[j] / a);
+            }
+            s->axis_price[(size_t)i * L + l] = price;
+            s->interceptT[(size_t)i * L + l] = s->intercept[l * n + i];
+        }
     }
 }
 
@@ -467,6 +479,8 @@ typedef struct {
     uint8_t *tier;    /* (L,) how far each leaf's bound has been refined */
     double *start;    /* (L, m) coordinate-descent points of refined leaves */
     double *shift;    /* (n, L) outputs' part fixed by immutable features */
+    double *near;     /* (m, L) each box's point nearest x */
+    double *interval, *axis, *e;   /* (L,) the output term's two bounds, e_i at the nearest points */
 } Scratch;
 
 /* Bounds are tightened lazily, only for the leaf that is lowest: the interval bound of every
@@ -495,28 +509,52 @@ static void search_state(const Search *s, int state, Scratch *w) {
             }
         }
     }
-    /* The interval bound: distance to the box plus each e_i^2's minimum over it. Loops over
-       the leaves, without branches, that the compiler vectorises. */
+    /* Loops over the leaves, without branches, that the compiler vectorises: the distance to
+       each box (from x to its nearest point, kept), then the larger of two bounds on the
+       output term beyond it. The interval bound: each e_i^2's minimum over the box. The
+       axis bound: moving past the nearest point d0 costs at least price_i per unit of
+       |V_i^1/2 e_i| removed (price_i the cheapest mutable feature's w_j / |V_i^1/2 C_ij|),
+       so J >= distance + min_t price_i t + beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a
+       Huber function of s_i, for each output i. */
+    double *near = w->near, *interval = w->interval, *axis = w->axis, *e = w->e;
+    for (int l = 0; l < L; l++) interval[l] = axis[l] = 0;
     for (int j = 0; j < m; j++) {
-        if (s->immutable[j]) continue;
         const double *lo = s->lowerT + (size_t)j * L, *hi = s->upperT + (size_t)j * L;
+        double *nj = near + (size_t)j * L;
         const double xj = x[j], wj = s->w[j];
+        if (s->immutable[j]) {
+            for (int l = 0; l < L; l++) nj[l] = xj;
+            continue;
+        }
         for (int l = 0; l < L; l++) {
-            double below = lo[l] - xj, above = xj - hi[l];
-            double gap = MAX(MAX(below, above), 0.0);
-            bound[l] += wj * gap;
+            double point = MIN(MAX(xj, lo[l]), hi[l]);
+            nj[l] = point;
+            bound[l] += wj * fabs(point - xj);
         }
     }
+    const double q = s->beta, quarter = 1 / (4 * q);
     for (int i = 0; i < n; i++) {
         const double *low = s->out_low + (size_t)i * L, *high = s->out_high + (size_t)i * L;
-        const double *fixed = shift + (size_t)i * L;
-        const double ri = r[i], weight = s->beta * s->v[i];
+        const double *fixed = shift + (size_t)i * L, *b = s->interceptT + (size_t)i * L;
+        const double *price = s->axis_price + (size_t)i * L;
+        const double ri = r[i], weight = q * s->v[i], root_v = s->root_v[i];
         for (int l = 0; l < L; l++) {
             double above = low[l] + fixed[l] - ri, below = ri - high[l] - fixed[l];
             double gap = MAX(MAX(above, below), 0.0);
-            bound[l] += weight * gap * gap;
+            interval[l] += weight * gap * gap;
+            e[l] = b[l] - ri;
+        }
+        for (int j = 0; j < m; j++) {
+            const double *c = s->coefT + ((size_t)i * m + j) * L, *nj = near + (size_t)j * L;
+            for (int l = 0; l < L; l++) e[l] += c[l] * nj[l];
+        }
+        for (int l = 0; l < L; l++) {
+            double size = root_v * fabs(e[l]), p = price[l];
+            double huber = 2 * q * size <= p ? q * size * size : p * size - p * p * quarter;
+            axis[l] = MAX(axis[l], huber);
         }
     }
+    for (int l = 0; l < L; l++) bound[l] += MAX(interval[l], axis[l]);
     int size = 0;
     for (int l = 0; l < L; l++) {
         if (!(bound[l] < INFINITY)) continue;
@@ -604,8 +642,10 @@ static void *run_block(void *arg) {
     Block *b = (Block *)arg;
     const Search *s = b->search;
     Scratch w = {malloc(sizeof(double) * s->L), malloc(sizeof(Entry) * s->L), malloc(s->L),
-                 malloc(sizeof(double) * (size_t)s->L * s->m), calloc((size_t)s->L * s->n, sizeof(double))};
-    if (!w.bound || !w.heap || !w.tier || !w.start || !w.shift) {
+                 malloc(sizeof(double) * (size_t)s->L * s->m), calloc((size_t)s->L * s->n, sizeof(double)),
+                 malloc(sizeof(double) * (size_t)s->L * s->m), malloc(sizeof(double) * s->L),
+                 malloc(sizeof(double) * s->L), malloc(sizeof(double) * s->L)};
+    if (!w.bound || !w.heap || !w.tier || !w.start || !w.shift || !w.near || !w.interval || !w.axis || !w.e) {
         b->failed = 1;
     } else {
         for (int state = b->begin; state < b->end; state++) search_state(s, state, &w);
@@ -615,6 +655,10 @@ static void *run_block(void *arg) {
     free(w.tier);
     free(w.start);
     free(w.shift);
+    free(w.near);
+    free(w.interval);
+    free(w.axis);
+    free(w.e);
     return NULL;
 }
 
@@ -637,13 +681,16 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     s.lowerT = malloc(sizeof(double) * (size_t)L * m);
     s.upperT = malloc(sizeof(double) * (size_t)L * m);
     s.closed = malloc(sizeof(double) * (size_t)L);
+    s.coefT = malloc(sizeof(double) * (size_t)n * m * L);
+    s.interceptT = malloc(sizeof(double) * (size_t)n * L);
+    s.axis_price = malloc(sizeof(double) * (size_t)n * L);
     s.descent_gain = malloc(sizeof(double) * (size_t)L * m);
     s.descent_shrink = malloc(sizeof(double) * (size_t)L * m);
     for (int j = 0; j < m; j++) s.any_immutable |= immutable[j] != 0;
     for (int i = 0; i < n; i++) s.root_v[i] = sqrt((double)v[i]);
     int status = 0;
     if (!s.hessian || !s.out_low || !s.out_high || !s.lowerT || !s.upperT || !s.closed || !s.descent_gain
-        || !s.descent_shrink) {
+        || !s.descent_shrink || !s.coefT || !s.interceptT || !s.axis_price) {
         status = 2;
     } else {
         precompute_leaves(&s);
@@ -673,5 +720,8 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     free(s.closed);
     free(s.descent_gain);
     free(s.descent_shrink);
+    free(s.coefT);
+    free(s.interceptT);
+    free(s.axis_price);
     return status;
 }
