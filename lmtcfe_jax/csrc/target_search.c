@@ -41,6 +41,7 @@ typedef struct {
     /* per leaf, shared: */
     double *hessian;                    /* (L, m, m) 2 beta C^T V C */
     double *descent_gain, *descent_shrink;  /* (L, m) coordinate descent's 2 beta / H_jj, w_j / H_jj (0: H_jj = 0) */
+    double *columns, *weighted_columns;     /* (L, m, n) C_ij and v_i C_ij, column j contiguous */
     double *out_low, *out_high;         /* (n, L) b + range of C x' over the box's mutable features */
     double *lowerT, *upperT;            /* (m, L) */
     double *closed;                     /* (L,) 0 for a real leaf whose mutable box is non-empty, else inf */
@@ -94,6 +95,7 @@ typedef struct {
     const float *coef;        /* (n, m) */
     const double *hessian;    /* (m, m) */
     const double *descent_gain, *descent_shrink;  /* (m,) */
+    const double *columns, *weighted_columns;     /* (m, n) */
     double dl[MAX_M], du[MAX_M], e0[MAX_N];
 } LeafProblem;
 
@@ -282,6 +284,10 @@ static void precompute_leaves(Search *s) {
                 if (!s->immutable[j] && a > 0) price = MIN(price, s->w[j] / a);
             }
             s->axis_price[(size_t)i * L + l] = price;
+            for (int j = 0; j < m; j++) {
+                s->columns[((size_t)l * m + j) * n + i] = c[i * m + j];
+                s->weighted_columns[((size_t)l * m + j) * n + i] = (double)s->v[i] * c[i * m + j];
+            }
             s->interceptT[(size_t)i * L + l] = s->intercept[l * n + i];
         }
     }
@@ -357,6 +363,8 @@ static void leaf_problem(const Search *s, int leaf, const float *x, const float 
     p->hessian = s->hessian + (size_t)leaf * m * m;
     p->descent_gain = s->descent_gain + (size_t)leaf * m;
     p->descent_shrink = s->descent_shrink + (size_t)leaf * m;
+    p->columns = s->columns + (size_t)leaf * m * n;
+    p->weighted_columns = s->weighted_columns + (size_t)leaf * m * n;
     const float *lo = s->lower + (size_t)leaf * m, *hi = s->upper + (size_t)leaf * m;
     for (int j = 0; j < m; j++) {
         p->dl[j] = s->immutable[j] ? 0.0 : (double)lo[j] - x[j];
@@ -404,14 +412,15 @@ static void coordinate_descent(const Search *s, const LeafProblem *p, double *d,
     for (int sweep = 0; sweep < sweeps; sweep++)
         for (int j = 0; j < m; j++) {
             if (p->descent_gain[j] == 0) continue;
-            double g = 0;   /* d/dd_j of sum_i v_i e_i^2 */
-            for (int i = 0; i < n; i++) g += s->v[i] * p->coef[i * m + j] * e[i];
+            const double *column = p->columns + j * n, *weighted = p->weighted_columns + j * n;
+            double g = 0;   /* d/dd_j of sum_i v_i e_i^2, over 2 */
+            for (int i = 0; i < n; i++) g += weighted[i] * e[i];
             double free = d[j] - p->descent_gain[j] * g, shrink = p->descent_shrink[j];
             double next = free > shrink ? free - shrink : free < -shrink ? free + shrink : 0.0;
             next = MIN(MAX(next, p->dl[j]), p->du[j]);
             double change = next - d[j];
             if (change == 0) continue;
-            for (int i = 0; i < n; i++) e[i] += p->coef[i * m + j] * change;
+            for (int i = 0; i < n; i++) e[i] += column[i] * change;
             d[j] = next;
         }
 }
@@ -684,13 +693,16 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     s.coefT = malloc(sizeof(double) * (size_t)n * m * L);
     s.interceptT = malloc(sizeof(double) * (size_t)n * L);
     s.axis_price = malloc(sizeof(double) * (size_t)n * L);
+    s.columns = malloc(sizeof(double) * (size_t)L * m * n);
+    s.weighted_columns = malloc(sizeof(double) * (size_t)L * m * n);
     s.descent_gain = malloc(sizeof(double) * (size_t)L * m);
     s.descent_shrink = malloc(sizeof(double) * (size_t)L * m);
     for (int j = 0; j < m; j++) s.any_immutable |= immutable[j] != 0;
     for (int i = 0; i < n; i++) s.root_v[i] = sqrt((double)v[i]);
     int status = 0;
     if (!s.hessian || !s.out_low || !s.out_high || !s.lowerT || !s.upperT || !s.closed || !s.descent_gain
-        || !s.descent_shrink || !s.coefT || !s.interceptT || !s.axis_price) {
+        || !s.descent_shrink || !s.coefT || !s.interceptT || !s.axis_price || !s.columns
+        || !s.weighted_columns) {
         status = 2;
     } else {
         precompute_leaves(&s);
@@ -723,5 +735,7 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     free(s.coefT);
     free(s.interceptT);
     free(s.axis_price);
+    free(s.columns);
+    free(s.weighted_columns);
     return status;
 }
