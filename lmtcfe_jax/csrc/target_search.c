@@ -26,6 +26,9 @@
 #define MAX(a, b) ((a) > (b) ? (a) : (b))
 #define MIN(a, b) ((a) < (b) ? (a) : (b))
 
+/* Leaves whose e_i(d0) are summed together in registers. */
+#define LEAF_BLOCK 8
+
 #define MAX_M 32
 #define MAX_N 32
 
@@ -45,8 +48,9 @@ typedef struct {
     double *out_low, *out_high;         /* (n, L) b + range of C x' over the box's mutable features */
     double *lowerT, *upperT;            /* (m, L) */
     double *closed;                     /* (L,) 0 for a real leaf whose mutable box is non-empty, else inf */
-    double *coefT, *interceptT;         /* (n, m, L), (n, L) */
-    double *axis_price;                 /* (n, L) min over mutable j of w_j / |V_i^1/2 C_ij| (inf: none) */
+    int L8;                             /* L rounded up to a multiple of LEAF_BLOCK */
+    double *coefT, *interceptT;         /* (n, m, L8), (n, L8), zero past L */
+    double *axis_price;                 /* (n, L8) min over mutable j of w_j / |V_i^1/2 C_ij| (inf: none) */
     int any_immutable;
     double root_v[MAX_N];               /* v_i^1/2 */
     /* outputs */
@@ -280,15 +284,15 @@ static void precompute_leaves(Search *s) {
             double price = INFINITY;
             for (int j = 0; j < m; j++) {
                 double a = s->root_v[i] * fabs((double)c[i * m + j]);
-                s->coefT[((size_t)i * m + j) * L + l] = c[i * m + j];
+                s->coefT[((size_t)i * m + j) * s->L8 + l] = c[i * m + j];
                 if (!s->immutable[j] && a > 0) price = MIN(price, s->w[j] / a);
             }
-            s->axis_price[(size_t)i * L + l] = price;
+            s->axis_price[(size_t)i * s->L8 + l] = price;
             for (int j = 0; j < m; j++) {
                 s->columns[((size_t)l * m + j) * n + i] = c[i * m + j];
                 s->weighted_columns[((size_t)l * m + j) * n + i] = (double)s->v[i] * c[i * m + j];
             }
-            s->interceptT[(size_t)i * L + l] = s->intercept[l * n + i];
+            s->interceptT[(size_t)i * s->L8 + l] = s->intercept[l * n + i];
         }
     }
 }
@@ -489,7 +493,7 @@ typedef struct {
     double *start;    /* (L, m) coordinate-descent points of refined leaves */
     double *shift;    /* (n, L) outputs' part fixed by immutable features */
     double *near;     /* (m, L) each box's point nearest x */
-    double *interval, *axis, *e;   /* (L,) the output term's two bounds, e_i at the nearest points */
+    double *interval, *axis;   /* (L,), (L8,) the output term's two bounds */
 } Scratch;
 
 /* Bounds are tightened lazily, only for the leaf that is lowest: the interval bound of every
@@ -525,11 +529,12 @@ static void search_state(const Search *s, int state, Scratch *w) {
        |V_i^1/2 e_i| removed (price_i the cheapest mutable feature's w_j / |V_i^1/2 C_ij|),
        so J >= distance + min_t price_i t + beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a
        Huber function of s_i, for each output i. */
-    double *near = w->near, *interval = w->interval, *axis = w->axis, *e = w->e;
+    const int L8 = s->L8;
+    double *near = w->near, *interval = w->interval, *axis = w->axis;
     for (int l = 0; l < L; l++) interval[l] = axis[l] = 0;
     for (int j = 0; j < m; j++) {
         const double *lo = s->lowerT + (size_t)j * L, *hi = s->upperT + (size_t)j * L;
-        double *nj = near + (size_t)j * L;
+        double *nj = near + (size_t)j * L8;   /* zero past L */
         const double xj = x[j], wj = s->w[j];
         if (s->immutable[j]) {
             for (int l = 0; l < L; l++) nj[l] = xj;
@@ -544,23 +549,27 @@ static void search_state(const Search *s, int state, Scratch *w) {
     const double q = s->beta, quarter = 1 / (4 * q);
     for (int i = 0; i < n; i++) {
         const double *low = s->out_low + (size_t)i * L, *high = s->out_high + (size_t)i * L;
-        const double *fixed = shift + (size_t)i * L, *b = s->interceptT + (size_t)i * L;
-        const double *price = s->axis_price + (size_t)i * L;
+        const double *fixed = shift + (size_t)i * L, *b = s->interceptT + (size_t)i * L8;
+        const double *price = s->axis_price + (size_t)i * L8, *c_i = s->coefT + (size_t)i * m * L8;
         const double ri = r[i], weight = q * s->v[i], root_v = s->root_v[i];
         for (int l = 0; l < L; l++) {
             double above = low[l] + fixed[l] - ri, below = ri - high[l] - fixed[l];
             double gap = MAX(MAX(above, below), 0.0);
             interval[l] += weight * gap * gap;
-            e[l] = b[l] - ri;
         }
-        for (int j = 0; j < m; j++) {
-            const double *c = s->coefT + ((size_t)i * m + j) * L, *nj = near + (size_t)j * L;
-            for (int l = 0; l < L; l++) e[l] += c[l] * nj[l];
-        }
-        for (int l = 0; l < L; l++) {
-            double size = root_v * fabs(e[l]), p = price[l];
-            double huber = 2 * q * size <= p ? q * size * size : p * size - p * p * quarter;
-            axis[l] = MAX(axis[l], huber);
+        /* e_i at the nearest points, a block of leaves at a time in registers. */
+        for (int l0 = 0; l0 < L8; l0 += LEAF_BLOCK) {
+            double e[LEAF_BLOCK];
+            for (int t = 0; t < LEAF_BLOCK; t++) e[t] = b[l0 + t] - ri;
+            for (int j = 0; j < m; j++) {
+                const double *c = c_i + (size_t)j * L8 + l0, *nj = near + (size_t)j * L8 + l0;
+                for (int t = 0; t < LEAF_BLOCK; t++) e[t] += c[t] * nj[t];
+            }
+            for (int t = 0; t < LEAF_BLOCK; t++) {
+                double size = root_v * fabs(e[t]), p = price[l0 + t];
+                double huber = 2 * q * size <= p ? q * size * size : p * size - p * p * quarter;
+                axis[l0 + t] = MAX(axis[l0 + t], huber);
+            }
         }
     }
     for (int l = 0; l < L; l++) bound[l] += MAX(interval[l], axis[l]);
@@ -652,9 +661,9 @@ static void *run_block(void *arg) {
     const Search *s = b->search;
     Scratch w = {malloc(sizeof(double) * s->L), malloc(sizeof(Entry) * s->L), malloc(s->L),
                  malloc(sizeof(double) * (size_t)s->L * s->m), calloc((size_t)s->L * s->n, sizeof(double)),
-                 malloc(sizeof(double) * (size_t)s->L * s->m), malloc(sizeof(double) * s->L),
-                 malloc(sizeof(double) * s->L), malloc(sizeof(double) * s->L)};
-    if (!w.bound || !w.heap || !w.tier || !w.start || !w.shift || !w.near || !w.interval || !w.axis || !w.e) {
+                 calloc((size_t)s->L8 * s->m, sizeof(double)), malloc(sizeof(double) * s->L),
+                 malloc(sizeof(double) * s->L8)};
+    if (!w.bound || !w.heap || !w.tier || !w.start || !w.shift || !w.near || !w.interval || !w.axis) {
         b->failed = 1;
     } else {
         for (int state = b->begin; state < b->end; state++) search_state(s, state, &w);
@@ -667,7 +676,6 @@ static void *run_block(void *arg) {
     free(w.near);
     free(w.interval);
     free(w.axis);
-    free(w.e);
     return NULL;
 }
 
@@ -690,9 +698,10 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     s.lowerT = malloc(sizeof(double) * (size_t)L * m);
     s.upperT = malloc(sizeof(double) * (size_t)L * m);
     s.closed = malloc(sizeof(double) * (size_t)L);
-    s.coefT = malloc(sizeof(double) * (size_t)n * m * L);
-    s.interceptT = malloc(sizeof(double) * (size_t)n * L);
-    s.axis_price = malloc(sizeof(double) * (size_t)n * L);
+    s.L8 = (L + LEAF_BLOCK - 1) / LEAF_BLOCK * LEAF_BLOCK;
+    s.coefT = calloc((size_t)n * m * s.L8, sizeof(double));
+    s.interceptT = calloc((size_t)n * s.L8, sizeof(double));
+    s.axis_price = calloc((size_t)n * s.L8, sizeof(double));
     s.columns = malloc(sizeof(double) * (size_t)L * m * n);
     s.weighted_columns = malloc(sizeof(double) * (size_t)L * m * n);
     s.descent_gain = malloc(sizeof(double) * (size_t)L * m);
