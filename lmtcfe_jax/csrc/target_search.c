@@ -413,7 +413,8 @@ static void coordinate_descent(const Search *s, const LeafProblem *p, double *d,
         for (int j = 0; j < m; j++) t += p->coef[i * m + j] * d[j];
         e[i] = t;
     }
-    for (int sweep = 0; sweep < sweeps; sweep++)
+    for (int sweep = 0, moving = 1; sweep < sweeps && moving; sweep++) {
+        moving = 0;   /* a sweep that moves no coordinate by a thousandth of its change tolerance ends it */
         for (int j = 0; j < m; j++) {
             if (p->descent_gain[j] == 0) continue;
             const double *column = p->columns + j * n, *weighted = p->weighted_columns + j * n;
@@ -426,7 +427,9 @@ static void coordinate_descent(const Search *s, const LeafProblem *p, double *d,
             if (change == 0) continue;
             for (int i = 0; i < n; i++) e[i] += column[i] * change;
             d[j] = next;
+            moving |= fabs(change) > 1e-3 * s->change_tol[j];
         }
+    }
 }
 
 /* One output: the exact minimiser of sum_j w_j |d_j| + beta v (e0 + c.d)^2 over the box
