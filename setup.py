@@ -7,10 +7,12 @@ without it, and without either explain() runs its pure-JAX search."""
 from setuptools import Extension, setup
 
 SOURCE = ["lmtcfe_jax/csrc/target_search.c"]
+HEADERS = ["lmtcfe_jax/csrc/xla_ffi.h"]
 FLAGS = ["-O3", "-std=c11"]
 
 setup(ext_modules=[
-    Extension("lmtcfe_jax._native", SOURCE, extra_compile_args=FLAGS, extra_link_args=["-pthread"], optional=True),
-    Extension("lmtcfe_jax._native_avx2", SOURCE, extra_compile_args=FLAGS + ["-mavx2", "-mfma"],
+    Extension("lmtcfe_jax._native", SOURCE, depends=HEADERS, extra_compile_args=FLAGS, extra_link_args=["-pthread"],
+              optional=True),
+    Extension("lmtcfe_jax._native_avx2", SOURCE, depends=HEADERS, extra_compile_args=FLAGS + ["-mavx2", "-mfma"],
               extra_link_args=["-pthread"], optional=True),
 ])

@@ -12,14 +12,17 @@
    rounded to float32 inside the box, and its J evaluated there in float64.
 
    States are split into contiguous blocks over threads; a state's result depends on
-   nothing but its own inputs. Built by setup.py as lmtcfe_jax._native and called through
-   ctypes (lmtcfe_jax.native). */
+   nothing but its own inputs. Built by setup.py as lmtcfe_jax._native and called from the
+   compiled program as an XLA FFI custom call (lmtcfe_target_search_ffi, registered by
+   lmtcfe_jax.native). */
 
 #include <math.h>
 #include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "xla_ffi.h"
 
 /* fmax/fmin without their NaN rules, which keep gcc from inlining them (no NaN reaches
    the kernel: explain replaces non-finite rows before the search). */
@@ -750,4 +753,43 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     free(s.columns);
     free(s.weighted_columns);
     return status;
+}
+
+/* The XLA FFI handler. Arguments: x (S, m), r (S, n), lower, upper (L, m) float32,
+   leaf_ok (L,) uint8, coef (L, n, m), intercept (L, n), w (m,), v (n,), change_tol (m,)
+   float32, immutable (m,) uint8, beta () float32, and int32 (4,) k, max_steps, threads,
+   bounds_only. Results: x_cf (S, k, m) float32, leaf (S, k) int32, J (S, k) float32,
+   any_feasible (S,) uint8, counts (S, 3) int32. */
+static void *buffer_data(void *const *list, int i) { return ((const XLA_FFI_Buffer *)list[i])->data; }
+static int64_t buffer_dim(void *const *list, int i, int axis) { return ((const XLA_FFI_Buffer *)list[i])->dims[axis]; }
+
+XLA_FFI_Error *lmtcfe_target_search_ffi(XLA_FFI_CallFrame *frame) {
+    const XLA_FFI_Api *api = frame->api;
+    if (frame->extension_start && frame->extension_start->type == XLA_FFI_Extension_Metadata) {
+        /* XLA asks which API version the handler speaks: the caller's own. */
+        XLA_FFI_Metadata *metadata = ((XLA_FFI_Metadata_Extension *)frame->extension_start)->metadata;
+        metadata->api_version = (XLA_FFI_Api_Version){sizeof(XLA_FFI_Api_Version), NULL,
+                                                      api->api_version.major_version, api->api_version.minor_version};
+        metadata->traits = 0;
+        return NULL;
+    }
+    void *const *in = frame->args.args, *const *out = frame->rets.rets;
+    if (frame->args.size != 13 || frame->rets.size != 5) {
+        XLA_FFI_Error_Create_Args error = {sizeof(error), NULL, "lmtcfe_target_search: expected 13 arguments and 5 results",
+                                           XLA_FFI_Error_Code_INVALID_ARGUMENT};
+        return api->XLA_FFI_Error_Create(&error);
+    }
+    const int32_t *param = buffer_data(in, 12);
+    int status = lmtcfe_target_search(
+        (int)buffer_dim(in, 0, 0), (int)buffer_dim(in, 0, 1), (int)buffer_dim(in, 1, 1), (int)buffer_dim(in, 5, 0),
+        param[0], param[1], param[2], param[3], buffer_data(in, 0), buffer_data(in, 1), buffer_data(in, 2),
+        buffer_data(in, 3), buffer_data(in, 4), buffer_data(in, 5), buffer_data(in, 6), buffer_data(in, 7),
+        buffer_data(in, 8), buffer_data(in, 9), buffer_data(in, 10), *(const float *)buffer_data(in, 11),
+        buffer_data(out, 0), buffer_data(out, 1), buffer_data(out, 2), buffer_data(out, 3), buffer_data(out, 4));
+    if (!status) return NULL;
+    XLA_FFI_Error_Create_Args error = {
+        sizeof(error), NULL,
+        status == 1 ? "lmtcfe_target_search: sizes out of range (m, n <= 32, k <= 64)" : "lmtcfe_target_search: out of memory",
+        status == 1 ? XLA_FFI_Error_Code_INVALID_ARGUMENT : XLA_FFI_Error_Code_RESOURCE_EXHAUSTED};
+    return api->XLA_FFI_Error_Create(&error);
 }
