@@ -8,7 +8,7 @@ from setuptools import Extension, setup
 
 SOURCE = ["lmtcfe_jax/csrc/target_search.c"]
 HEADERS = ["lmtcfe_jax/csrc/xla_ffi.h"]
-FLAGS = ["-O3", "-std=c11"]
+FLAGS = ["-O3", "-std=c11", "-Wno-psabi"]   # (the vector helpers are internal: no ABI crosses)
 
 setup(ext_modules=[
     Extension("lmtcfe_jax._native", SOURCE, depends=HEADERS, extra_compile_args=FLAGS, extra_link_args=["-pthread"],

@@ -25,8 +25,9 @@ tree baked in as a constant runs faster, and would flatter the parts):
 * ``native``: the search as explain runs it on the CPU, in the native kernel
   (:mod:`lmtcfe_jax.native`): ``search_us_per_state`` (the kernel alone, all threads),
   ``bounds_us_per_state`` (its interval-bound pass over every leaf), and per state the
-  leaves whose bound it refined at the nearest box point, refined again after coordinate
-  descent, and solved (means); ``explain_pure_jax_ms`` is the whole call with the
+  leaves it bounded (those in the blocks of leaves it opened), whose bound it refined at
+  the nearest box point, refined again after coordinate descent, and solved (means);
+  ``explain_pure_jax_ms`` is the whole call with the
   pure-JAX search (``SolverOptions(native=False)``), whose parts the fields above time.
 
 Prints one JSON line per application and writes them to benchmarks/results/breakdown.json.
@@ -182,8 +183,9 @@ def native_breakdown(tree, states, targets, cons, wts, repeats) -> dict:
     counts = np.asarray(search(states, targets)[4]).mean(axis=0)
     return {"search_us_per_state": round(1e3 * median_ms(lambda: search(states, targets), repeats) / S, 2),
             "bounds_us_per_state": round(1e3 * median_ms(lambda: bounds(states, targets), repeats) / S, 2),
-            "refined_at_nearest_point_mean": round(float(counts[0]), 2),
-            "refined_after_descent_mean": round(float(counts[1]), 2), "solved_mean": round(float(counts[2]), 2)}
+            "leaves_bounded_mean": round(float(counts[0]), 2),
+            "refined_at_nearest_point_mean": round(float(counts[1]), 2),
+            "refined_after_descent_mean": round(float(counts[2]), 2), "solved_mean": round(float(counts[3]), 2)}
 
 
 def main(argv=None):

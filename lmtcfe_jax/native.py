@@ -84,10 +84,11 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
                   bounds_only: bool = False):
     """The exact target-mode search of S states x (S, m) with targets r (S, n): x_cf
     (S, k, m), leaf (S, k) int32, J (S, k) float32 (+inf and leaf -1 in slots without an
-    explanation), whether any leaf's box is feasible (S,) bool, and per state (S, 3) int32
-    the leaves whose bound was refined at the box point nearest x, those refined again
-    after coordinate descent, and those solved. ``bounds_only``: stop after every leaf's
-    interval bound (no explanations; benchmarks/breakdown.py times the bound pass so).
+    explanation), whether any leaf's box is feasible (S,) bool, and per state (S, 4) int32
+    the leaves bounded (those in the blocks of leaves opened), the leaves whose bound was
+    refined at the box point nearest x, those refined again after coordinate descent, and
+    those solved. ``bounds_only``: bound every leaf and stop (no explanations;
+    benchmarks/breakdown.py times the bound pass so).
     Traceable: the kernel runs as an XLA FFI custom call."""
     S, m = x.shape
     n, k = r.shape[1], num_explanations
@@ -97,7 +98,7 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
     params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, int(bounds_only)], jnp.int32)
     results = (jax.ShapeDtypeStruct((S, k, m), jnp.float32), jax.ShapeDtypeStruct((S, k), jnp.int32),
                jax.ShapeDtypeStruct((S, k), jnp.float32), jax.ShapeDtypeStruct((S,), jnp.uint8),
-               jax.ShapeDtypeStruct((S, 3), jnp.int32))
+               jax.ShapeDtypeStruct((S, 4), jnp.int32))
     byte = lambda a: a.astype(jnp.uint8)
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     x_cf, leaf, objective, feasible, counts = jax.ffi.ffi_call(TARGET_NAME, results, vmap_method="sequential")(

@@ -88,11 +88,12 @@ def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
     for r in records.values():
         assert r["states"] == 64 and r["explain_ms"] > 0 and r["bounds_ms"] > 0 and r["bounds_gflops_achieved"] > 0
         assert set(r["solve_us_per_lane"]) == {f"{k}_{n}" for k in ("whole", "first_order") for n in (64, 1024)}
-        # The native kernel: every leaf it solves had its bound refined first, twice with
-        # several outputs; with one the nearest-point bound is the optimum (no descent).
+        # The native kernel: every leaf it solves was bounded and had its bound refined
+        # first, twice with several outputs; with one the nearest-point bound is the
+        # optimum (no descent).
         kernel = r["native"]
         assert kernel["search_us_per_state"] > 0 and kernel["bounds_us_per_state"] > 0
-        nearest, descent, solved = (kernel[f] for f in ("refined_at_nearest_point_mean", "refined_after_descent_mean",
-                                                         "solved_mean"))
-        assert nearest >= solved >= 1
+        bounded, nearest, descent, solved = (kernel[f] for f in ("leaves_bounded_mean", "refined_at_nearest_point_mean",
+                                                                  "refined_after_descent_mean", "solved_mean"))
+        assert r["leaves"] >= bounded >= nearest >= solved >= 1
         assert descent == 0 if r["outputs"] == 1 else nearest >= descent >= solved

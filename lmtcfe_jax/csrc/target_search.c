@@ -7,6 +7,10 @@
    beta sum_i v_i times the squared distance of 0 from the interval of e_i = y'_i - r_i over
    the box; each term's minimum over the box, so their sum is below J everywhere in it),
    then leaves solved exactly in order of bound until no bound is below the k-th best J.
+   Leaf bounds are themselves computed lazily, a block of LEAF_BLOCK consecutive leaves
+   (neighbours in the tree) at a time: a block's bound (the distance to the hull of its
+   leaves' boxes plus the interval term of the hull of their output ranges) is below every
+   bound in it, so a block whose bound is not below the k-th best J is never opened.
    A leaf is solved by a primal active-set method in float64 (the same method as
    lmtcfe_jax.solve.active_set, from the box point nearest x); the point returned is
    rounded to float32 inside the box, and its J evaluated there in float64.
@@ -29,8 +33,19 @@
 #define MAX(a, b) ((a) > (b) ? (a) : (b))
 #define MIN(a, b) ((a) < (b) ? (a) : (b))
 
-/* Leaves whose e_i(d0) are summed together in registers. */
+/* Leaves bounded together: a block of consecutive leaves (neighbours in the tree), as
+   HALVES vectors of 4 doubles (GCC/Clang vector extensions: AVX where built with it,
+   pairs of SSE2 registers otherwise). */
 #define LEAF_BLOCK 8
+#define HALVES (LEAF_BLOCK / 4)
+typedef double v4d __attribute__((vector_size(32)));
+typedef int64_t v4i __attribute__((vector_size(32)));
+
+static inline v4d splat(double a) { return (v4d){a, a, a, a}; }
+static inline v4d select(v4i mask, v4d a, v4d b) { return (v4d)(((v4i)a & mask) | ((v4i)b & ~mask)); }
+static inline v4d vmax(v4d a, v4d b) { return select(a > b, a, b); }
+static inline v4d vmin(v4d a, v4d b) { return select(a < b, a, b); }
+static inline v4d vabs(v4d a) { return (v4d)((v4i)a & (v4i){INT64_MAX, INT64_MAX, INT64_MAX, INT64_MAX}); }
 
 #define MAX_M 32
 #define MAX_N 32
@@ -46,23 +61,28 @@ typedef struct {
     double beta;
     /* per leaf, shared: */
     double *hessian;                    /* (L, m, m) 2 beta C^T V C */
-    double *descent_gain, *descent_shrink;  /* (L, m) coordinate descent's 2 beta / H_jj, w_j / H_jj (0: H_jj = 0) */
-    double *columns, *weighted_columns;     /* (L, m, n) C_ij and v_i C_ij, column j contiguous */
-    double *out_low, *out_high;         /* (n, L) b + range of C x' over the box's mutable features */
-    double *lowerT, *upperT;            /* (m, L) */
-    double *closed;                     /* (L,) 0 for a real leaf whose mutable box is non-empty, else inf */
-    int L8;                             /* L rounded up to a multiple of LEAF_BLOCK */
-    double *coefT, *interceptT;         /* (n, m, L8), (n, L8), zero past L */
-    double *axis_price;                 /* (n, L8) min over mutable j of w_j / |V_i^1/2 C_ij| (inf: none) */
-    int any_immutable;
+    double *inverse_curvature, *descent_shrink;  /* (L, m) coordinate descent's 1 / H_jj, w_j / H_jj (0: H_jj = 0) */
+    /* Block-major leaf tables, B blocks of LEAF_BLOCK leaves (the last padded, closed): */
+    int B;
+    double *box_low, *box_high;         /* (B, m, LEAF_BLOCK) */
+    double *block_coef;                 /* (B, n, m, LEAF_BLOCK) C_ij */
+    double *block_intercept;            /* (B, n, LEAF_BLOCK) */
+    double *out_low, *out_high;         /* (B, n, LEAF_BLOCK) b + range of C x' over the box's mutable features */
+    double *axis_price;                 /* (B, n, LEAF_BLOCK) min over mutable j of w_j / |V_i^1/2 C_ij| (inf: none) */
+    double *closed;                     /* (B, LEAF_BLOCK) 0 for a real leaf whose mutable box is non-empty, else inf */
+    /* each block's hull, blocks last: */
+    double *hull_low, *hull_high;       /* (m, B) */
+    double *hull_out_low, *hull_out_high;  /* (n, B) the range of C x' + b over all of any open leaf's box */
+    double *hull_closed;                /* (B,) 0 if the block has an open leaf, else inf */
     double root_v[MAX_N];               /* v_i^1/2 */
     /* outputs */
     float *x_cf;                        /* (S, k, m) */
     int32_t *leaf_out;                  /* (S, k) */
     float *objective;                   /* (S, k) */
     uint8_t *any_feasible;              /* (S,) */
-    int32_t *counts;                    /* (S, 3) bounds refined at the nearest point, after descent; leaves solved */
-    int bounds_only;                    /* stop after the interval bounds (to time them) */
+    int32_t *counts;                    /* (S, 4) leaves bounded; bounds refined at the nearest point, after descent;
+                                           leaves solved */
+    int bounds_only;                    /* bound every leaf and stop (to time the bound pass) */
 } Search;
 
 /* Lower Cholesky factor of the f x f matrix a (row-major, stride f) in place, with the
@@ -101,8 +121,7 @@ static void cholesky_solve(const double *factor, int f, const double *b, double 
 typedef struct {
     const float *coef;        /* (n, m) */
     const double *hessian;    /* (m, m) */
-    const double *descent_gain, *descent_shrink;  /* (m,) */
-    const double *columns, *weighted_columns;     /* (m, n) */
+    const double *inverse_curvature, *descent_shrink;  /* (m,) */
     double dl[MAX_M], du[MAX_M], e0[MAX_N];
 } LeafProblem;
 
@@ -117,6 +136,16 @@ static double leaf_objective(const Search *s, const float *coef, const double *e
         out += s->v[i] * e * e;
     }
     return total + s->beta * out;
+}
+
+/* grad0 = 2 beta C^T V e0, the output term's gradient at d = 0: (m,). */
+static void output_gradient(const Search *s, const LeafProblem *p, double *grad0) {
+    const int m = s->m, n = s->n;
+    for (int j = 0; j < m; j++) grad0[j] = 0;
+    for (int i = 0; i < n; i++) {
+        const double weighted = 2 * s->beta * s->v[i] * p->e0[i];
+        for (int j = 0; j < m; j++) grad0[j] += p->coef[i * m + j] * weighted;
+    }
 }
 
 /* The free block's Newton point: H_FF t_F = rhs_F, with a tiny ridge (the block is singular
@@ -156,16 +185,14 @@ static void free_block_solve(int m, const double *hessian, const int *free_idx, 
    stopped by the first bound or zero crossing (which is then pinned); at a working-set
    optimum the pinned coordinate whose move lowers f most is released. */
 static void solve_leaf(const Search *s, const LeafProblem *p, double *d) {
-    const int m = s->m, n = s->n;
+    const int m = s->m;
     const double *hessian = p->hessian, *dl = p->dl, *du = p->du, *e0 = p->e0;
     const float *coef = p->coef;
     double grad0[MAX_M], sign[MAX_M], t[MAX_M], step[MAX_M], limit[MAX_M], rhs[MAX_M], start[MAX_M];
     int pinned[MAX_M], free_idx[MAX_M];
     double max_w = 0;
+    output_gradient(s, p, grad0);
     for (int j = 0; j < m; j++) {
-        double g = 0;
-        for (int i = 0; i < n; i++) g += coef[i * m + j] * s->v[i] * e0[i];
-        grad0[j] = 2 * s->beta * g;
         /* The start's working set: coordinates at 0 or at a bound (to a relative 1e-9 of the
            box's span or of the change tolerance) are pinned there. */
         double span = du[j] - dl[j], eps = 1e-9 * MAX(span < 1e30 ? span : 0.0, s->change_tol[j]);
@@ -249,8 +276,10 @@ static void solve_leaf(const Search *s, const LeafProblem *p, double *d) {
     if (leaf_objective(s, coef, e0, d) > leaf_objective(s, coef, e0, start)) memcpy(d, start, sizeof(double) * m);
 }
 
+#define AT(b, row, t) (((size_t)(b) * (row)) * LEAF_BLOCK + (t))   /* (B, rows, LEAF_BLOCK) row 0 */
+
 static void precompute_leaves(Search *s) {
-    const int m = s->m, n = s->n, L = s->L;
+    const int m = s->m, n = s->n, L = s->L, B = s->B;
     for (int l = 0; l < L; l++) {
         const float *c = s->coef + (size_t)l * n * m;
         for (int a = 0; a < m; a++)
@@ -261,41 +290,70 @@ static void precompute_leaves(Search *s) {
             }
         for (int j = 0; j < m; j++) {
             double hjj = s->hessian[((size_t)l * m + j) * m + j];
-            s->descent_gain[(size_t)l * m + j] = hjj > 0 ? 2 * s->beta / hjj : 0;
+            s->inverse_curvature[(size_t)l * m + j] = hjj > 0 ? 1 / hjj : 0;
             s->descent_shrink[(size_t)l * m + j] = hjj > 0 ? s->w[j] / hjj : 0;
         }
+    }
+    /* Block-major tables; padded leaves are closed, their entries 0. */
+    for (int blk = 0; blk < B; blk++) {
         for (int i = 0; i < n; i++) {
-            double low = s->intercept[l * n + i], high = low;
-            for (int j = 0; j < m; j++) {
-                double cij = c[i * m + j];
-                if (s->immutable[j] || cij == 0) continue;
-                double a = cij * s->lower[l * m + j], b = cij * s->upper[l * m + j];
-                low += MIN(a, b);
-                high += MAX(a, b);
-            }
-            s->out_low[(size_t)i * L + l] = low;
-            s->out_high[(size_t)i * L + l] = high;
+            s->hull_out_low[(size_t)i * B + blk] = INFINITY;
+            s->hull_out_high[(size_t)i * B + blk] = -INFINITY;
         }
-        int closed = s->leaf_ok[l];
         for (int j = 0; j < m; j++) {
-            s->lowerT[(size_t)j * L + l] = s->lower[l * m + j];
-            s->upperT[(size_t)j * L + l] = s->upper[l * m + j];
-            closed &= s->immutable[j] || s->lower[l * m + j] <= s->upper[l * m + j];
+            s->hull_low[(size_t)j * B + blk] = INFINITY;
+            s->hull_high[(size_t)j * B + blk] = -INFINITY;
         }
-        s->closed[l] = closed ? 0.0 : INFINITY;
-        for (int i = 0; i < n; i++) {
-            double price = INFINITY;
-            for (int j = 0; j < m; j++) {
-                double a = s->root_v[i] * fabs((double)c[i * m + j]);
-                s->coefT[((size_t)i * m + j) * s->L8 + l] = c[i * m + j];
-                if (!s->immutable[j] && a > 0) price = MIN(price, s->w[j] / a);
+        int any_open = 0;
+        for (int t = 0; t < LEAF_BLOCK; t++) {
+            const int l = blk * LEAF_BLOCK + t;
+            if (l >= L) {
+                s->closed[AT(blk, 1, t)] = INFINITY;
+                continue;
             }
-            s->axis_price[(size_t)i * s->L8 + l] = price;
+            const float *c = s->coef + (size_t)l * n * m;
+            int open = s->leaf_ok[l];
             for (int j = 0; j < m; j++) {
-                s->columns[((size_t)l * m + j) * n + i] = c[i * m + j];
-                s->weighted_columns[((size_t)l * m + j) * n + i] = (double)s->v[i] * c[i * m + j];
+                s->box_low[AT(blk, m, t) + (size_t)j * LEAF_BLOCK] = s->lower[l * m + j];
+                s->box_high[AT(blk, m, t) + (size_t)j * LEAF_BLOCK] = s->upper[l * m + j];
+                open &= s->immutable[j] || s->lower[l * m + j] <= s->upper[l * m + j];
             }
-            s->interceptT[(size_t)i * s->L8 + l] = s->intercept[l * n + i];
+            s->closed[AT(blk, 1, t)] = open ? 0.0 : INFINITY;
+            for (int i = 0; i < n; i++) {
+                const size_t at = AT(blk, n, t) + (size_t)i * LEAF_BLOCK;
+                double low = s->intercept[l * n + i], high = low, full_low = low, full_high = low, price = INFINITY;
+                for (int j = 0; j < m; j++) {
+                    double cij = c[i * m + j], rate = s->root_v[i] * fabs(cij);
+                    s->block_coef[(AT(blk, n * m, t)) + ((size_t)i * m + j) * LEAF_BLOCK] = cij;
+                    if (cij == 0) continue;   /* (an open box may be unbounded) */
+                    double a = cij * s->lower[l * m + j], b = cij * s->upper[l * m + j];
+                    full_low += MIN(a, b);
+                    full_high += MAX(a, b);
+                    if (s->immutable[j]) continue;
+                    low += MIN(a, b);
+                    high += MAX(a, b);
+                    if (rate > 0) price = MIN(price, s->w[j] / rate);
+                }
+                s->block_intercept[at] = s->intercept[l * n + i];
+                s->out_low[at] = low;
+                s->out_high[at] = high;
+                s->axis_price[at] = price;
+                if (open) {   /* immutable features move over the box here: the hull holds for any x_j in it */
+                    s->hull_out_low[(size_t)i * B + blk] = MIN(s->hull_out_low[(size_t)i * B + blk], full_low);
+                    s->hull_out_high[(size_t)i * B + blk] = MAX(s->hull_out_high[(size_t)i * B + blk], full_high);
+                }
+            }
+            if (!open) continue;
+            any_open = 1;
+            for (int j = 0; j < m; j++) {
+                s->hull_low[(size_t)j * B + blk] = MIN(s->hull_low[(size_t)j * B + blk], s->lower[l * m + j]);
+                s->hull_high[(size_t)j * B + blk] = MAX(s->hull_high[(size_t)j * B + blk], s->upper[l * m + j]);
+            }
+        }
+        s->hull_closed[blk] = any_open ? 0.0 : INFINITY;
+        if (!any_open) {   /* finite placeholders: the block's bound is inf either way */
+            for (int j = 0; j < m; j++) s->hull_low[(size_t)j * B + blk] = s->hull_high[(size_t)j * B + blk] = 0;
+            for (int i = 0; i < n; i++) s->hull_out_low[(size_t)i * B + blk] = s->hull_out_high[(size_t)i * B + blk] = 0;
         }
     }
 }
@@ -368,10 +426,8 @@ static void leaf_problem(const Search *s, int leaf, const float *x, const float 
     const int m = s->m, n = s->n;
     p->coef = s->coef + (size_t)leaf * n * m;
     p->hessian = s->hessian + (size_t)leaf * m * m;
-    p->descent_gain = s->descent_gain + (size_t)leaf * m;
+    p->inverse_curvature = s->inverse_curvature + (size_t)leaf * m;
     p->descent_shrink = s->descent_shrink + (size_t)leaf * m;
-    p->columns = s->columns + (size_t)leaf * m * n;
-    p->weighted_columns = s->weighted_columns + (size_t)leaf * m * n;
     const float *lo = s->lower + (size_t)leaf * m, *hi = s->upper + (size_t)leaf * m;
     for (int j = 0; j < m; j++) {
         p->dl[j] = s->immutable[j] ? 0.0 : (double)lo[j] - x[j];
@@ -407,28 +463,26 @@ static double bound_along(const Search *s, const LeafProblem *p, const double *d
 }
 
 /* Sweeps of exact coordinate descent on the leaf problem from d (in place): a point near
-   the optimum, for the refined bound and as the active set's start. */
+   the optimum, for the refined bound and as the active set's start. The gradient of the
+   output term, G = grad0 + H d, is kept up to date (each move adds a column of H: no
+   dot product on the way from one coordinate to the next). */
 static void coordinate_descent(const Search *s, const LeafProblem *p, double *d, int sweeps) {
-    const int m = s->m, n = s->n;
-    double e[MAX_N];
-    for (int i = 0; i < n; i++) {
-        double t = p->e0[i];
-        for (int j = 0; j < m; j++) t += p->coef[i * m + j] * d[j];
-        e[i] = t;
-    }
+    const int m = s->m;
+    double gradient[MAX_M];
+    output_gradient(s, p, gradient);
+    for (int j = 0; j < m; j++)
+        for (int k = 0; k < m; k++) gradient[k] += p->hessian[j * m + k] * d[j];
     for (int sweep = 0, moving = 1; sweep < sweeps && moving; sweep++) {
         moving = 0;   /* a sweep that moves no coordinate by a thousandth of its change tolerance ends it */
         for (int j = 0; j < m; j++) {
-            if (p->descent_gain[j] == 0) continue;
-            const double *column = p->columns + j * n, *weighted = p->weighted_columns + j * n;
-            double g = 0;   /* d/dd_j of sum_i v_i e_i^2, over 2 */
-            for (int i = 0; i < n; i++) g += weighted[i] * e[i];
-            double free = d[j] - p->descent_gain[j] * g, shrink = p->descent_shrink[j];
+            if (p->inverse_curvature[j] == 0) continue;
+            double free = d[j] - p->inverse_curvature[j] * gradient[j], shrink = p->descent_shrink[j];
             double next = free > shrink ? free - shrink : free < -shrink ? free + shrink : 0.0;
             next = MIN(MAX(next, p->dl[j]), p->du[j]);
             double change = next - d[j];
             if (change == 0) continue;
-            for (int i = 0; i < n; i++) e[i] += column[i] * change;
+            const double *column = p->hessian + j * m;   /* H is symmetric */
+            for (int k = 0; k < m; k++) gradient[k] += column[k] * change;
             d[j] = next;
             moving |= fabs(change) > 1e-3 * s->change_tol[j];
         }
@@ -491,104 +545,121 @@ static Entry heap_pop(Entry *heap, int *size) {
     return top;
 }
 
+static void heap_push(Entry *heap, int *size, Entry e) {
+    int i = (*size)++;
+    while (i > 0) {
+        int parent = (i - 1) / 2;
+        if (!entry_less(e, heap[parent])) break;
+        heap[i] = heap[parent];
+        i = parent;
+    }
+    heap[i] = e;
+}
+
 /* Per-thread scratch. */
 typedef struct {
-    double *bound;    /* (L,) */
-    Entry *heap;      /* (L,) */
+    Entry *heap;      /* (B + L,) blocks as entries L + b */
     uint8_t *tier;    /* (L,) how far each leaf's bound has been refined */
     double *start;    /* (L, m) coordinate-descent points of refined leaves */
-    double *shift;    /* (n, L) outputs' part fixed by immutable features */
-    double *near;     /* (m, L) each box's point nearest x */
-    double *interval, *axis;   /* (L,), (L8,) the output term's two bounds */
+    double *block_bound;   /* (B,) */
 } Scratch;
 
-/* Bounds are tightened lazily, only for the leaf that is lowest: the interval bound of every
-   leaf, then (tier 1) the one-output bound along V^1/2 e at the box point nearest x, then
-   (tier 2) along V^1/2 e after coordinate descent, then (tier 3) the exact solve. Each is
-   a valid lower bound, shrunk by a relative 1e-12 for float64 rounding. */
+/* Bounds are tightened lazily, only for the entry that is lowest: a block's bound, then
+   its leaves' interval and axis bounds, then (tier 1) the one-output bound along V^1/2 e
+   at the box point nearest x, then (tier 2) along V^1/2 e after coordinate descent, then
+   (tier 3) the exact solve. Each is a valid lower bound, shrunk by a relative 1e-12 for
+   float64 rounding. */
 #define REFINE_SWEEPS 8
 #define SLACK (1 - 1e-12)
 
-/* One state: bounds of every leaf, then exact solves, lowest bound first, until no bound
-   is below the k-th best J. */
-static void search_state(const Search *s, int state, Scratch *w) {
-    const int m = s->m, n = s->n, L = s->L, k = s->k;
-    const float *x = s->x + (size_t)state * m, *r = s->r + (size_t)state * n;
-    double *bound = w->bound, *shift = w->shift;
-    for (int l = 0; l < L; l++) bound[l] = s->closed[l];
-    if (s->any_immutable) {   /* immutable features: x_j in the box, and C_ij x_j fixed */
-        for (int i = 0; i < n; i++)
-            for (int l = 0; l < L; l++) shift[(size_t)i * L + l] = 0;
-        for (int j = 0; j < m; j++) {
-            if (!s->immutable[j]) continue;
-            const double *lo = s->lowerT + (size_t)j * L, *hi = s->upperT + (size_t)j * L;
-            for (int l = 0; l < L; l++) {
-                if (!(lo[l] <= x[j] && x[j] <= hi[l])) bound[l] = INFINITY;
-                for (int i = 0; i < n; i++) shift[(size_t)i * L + l] += (double)s->coef[((size_t)l * n + i) * m + j] * x[j];
-            }
-        }
-    }
-    /* Loops over the leaves, without branches, that the compiler vectorises: the distance to
-       each box (from x to its nearest point, kept), then the larger of two bounds on the
-       output term beyond it. The interval bound: each e_i^2's minimum over the box. The
-       axis bound: moving past the nearest point d0 costs at least price_i per unit of
-       |V_i^1/2 e_i| removed (price_i the cheapest mutable feature's w_j / |V_i^1/2 C_ij|),
-       so J >= distance + min_t price_i t + beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a
-       Huber function of s_i, for each output i. */
-    const int L8 = s->L8;
-    double *near = w->near, *interval = w->interval, *axis = w->axis;
-    for (int l = 0; l < L; l++) interval[l] = axis[l] = 0;
+/* Every block's bound: the weighted L1 distance to the hull of its leaves' boxes (+inf
+   where an immutable feature's value lies outside it) plus beta sum_i v_i times the
+   squared distance of r_i from the hull of the leaves' output ranges. Loops over the
+   blocks, without branches, that the compiler vectorises. */
+static void block_bounds(const Search *s, const float *x, const float *r, double *bound) {
+    const int m = s->m, n = s->n, B = s->B;
+    for (int b = 0; b < B; b++) bound[b] = s->hull_closed[b];
     for (int j = 0; j < m; j++) {
-        const double *lo = s->lowerT + (size_t)j * L, *hi = s->upperT + (size_t)j * L;
-        double *nj = near + (size_t)j * L8;   /* zero past L */
-        const double xj = x[j], wj = s->w[j];
-        if (s->immutable[j]) {
-            for (int l = 0; l < L; l++) nj[l] = xj;
-            continue;
-        }
-        for (int l = 0; l < L; l++) {
-            double point = MIN(MAX(xj, lo[l]), hi[l]);
-            nj[l] = point;
-            bound[l] += wj * fabs(point - xj);
+        const double *lo = s->hull_low + (size_t)j * B, *hi = s->hull_high + (size_t)j * B;
+        const double xj = x[j], wj = s->immutable[j] ? 0.0 : s->w[j];
+        const double outside = s->immutable[j] ? INFINITY : 0.0;
+        for (int b = 0; b < B; b++) {
+            double point = MIN(MAX(xj, lo[b]), hi[b]);
+            bound[b] += point == xj ? 0.0 : outside + wj * fabs(point - xj);
         }
     }
-    const double q = s->beta, quarter = 1 / (4 * q);
     for (int i = 0; i < n; i++) {
-        const double *low = s->out_low + (size_t)i * L, *high = s->out_high + (size_t)i * L;
-        const double *fixed = shift + (size_t)i * L, *b = s->interceptT + (size_t)i * L8;
-        const double *price = s->axis_price + (size_t)i * L8, *c_i = s->coefT + (size_t)i * m * L8;
-        const double ri = r[i], weight = q * s->v[i], root_v = s->root_v[i];
-        for (int l = 0; l < L; l++) {
-            double above = low[l] + fixed[l] - ri, below = ri - high[l] - fixed[l];
-            double gap = MAX(MAX(above, below), 0.0);
-            interval[l] += weight * gap * gap;
-        }
-        /* e_i at the nearest points, a block of leaves at a time in registers. */
-        for (int l0 = 0; l0 < L8; l0 += LEAF_BLOCK) {
-            double e[LEAF_BLOCK];
-            for (int t = 0; t < LEAF_BLOCK; t++) e[t] = b[l0 + t] - ri;
-            for (int j = 0; j < m; j++) {
-                const double *c = c_i + (size_t)j * L8 + l0, *nj = near + (size_t)j * L8 + l0;
-                for (int t = 0; t < LEAF_BLOCK; t++) e[t] += c[t] * nj[t];
-            }
-            for (int t = 0; t < LEAF_BLOCK; t++) {
-                double size = root_v * fabs(e[t]), p = price[l0 + t];
-                double huber = 2 * q * size <= p ? q * size * size : p * size - p * p * quarter;
-                axis[l0 + t] = MAX(axis[l0 + t], huber);
-            }
+        const double *low = s->hull_out_low + (size_t)i * B, *high = s->hull_out_high + (size_t)i * B;
+        const double ri = r[i], weight = s->beta * s->v[i];
+        for (int b = 0; b < B; b++) {
+            double gap = MAX(MAX(low[b] - ri, ri - high[b]), 0.0);
+            bound[b] += weight * gap * gap;
         }
     }
-    for (int l = 0; l < L; l++) bound[l] += MAX(interval[l], axis[l]);
-    int size = 0;
-    for (int l = 0; l < L; l++) {
-        if (!(bound[l] < INFINITY)) continue;
-        w->tier[l] = 0;
-        w->heap[size++] = (Entry){bound[l] * SLACK, l};
-    }
-    for (int i = size / 2 - 1; i >= 0; i--) sift_down(w->heap, size, i);
-    s->any_feasible[state] = (uint8_t)(size > 0);
-    if (s->bounds_only) size = 0;
+}
 
+/* The bounds of block b's leaves (LEAF_BLOCK,): the distance to each box (from x to its
+   nearest point d0; +inf where an immutable feature lies outside the box), then the
+   larger of two bounds on the output term beyond it. The interval bound: each e_i^2's
+   minimum over the box. The axis bound: moving past d0 costs at least price_i per unit
+   of |V_i^1/2 e_i| removed (price_i the cheapest mutable feature's w_j / |V_i^1/2 C_ij|),
+   so J >= distance + min_t price_i t + beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a
+   Huber function of s_i, for each output i. */
+static void leaf_bounds(const Search *s, const float *x, const float *r, int b, double *bound) {
+    const int m = s->m, n = s->n;
+    v4d near[MAX_M][HALVES], total[HALVES], interval[HALVES], axis[HALVES];
+    const v4d *closed = (const v4d *)(s->closed + AT(b, 1, 0));
+    for (int h = 0; h < HALVES; h++) {
+        total[h] = closed[h];
+        interval[h] = axis[h] = splat(0.0);
+    }
+    for (int j = 0; j < m; j++) {
+        const v4d *lo = (const v4d *)(s->box_low + AT(b, m, 0) + (size_t)j * LEAF_BLOCK);
+        const v4d *hi = (const v4d *)(s->box_high + AT(b, m, 0) + (size_t)j * LEAF_BLOCK);
+        const v4d xj = splat(x[j]), wj = splat(s->w[j]);
+        for (int h = 0; h < HALVES; h++) {
+            if (s->immutable[j]) {
+                near[j][h] = xj;
+                total[h] += select((lo[h] <= xj) & (xj <= hi[h]), splat(0.0), splat(INFINITY));
+            } else {
+                v4d point = vmin(vmax(xj, lo[h]), hi[h]);
+                near[j][h] = point;
+                total[h] += wj * vabs(point - xj);
+            }
+        }
+    }
+    const double q = s->beta;
+    for (int i = 0; i < n; i++) {
+        const size_t row = AT(b, n, 0) + (size_t)i * LEAF_BLOCK;
+        const v4d *low = (const v4d *)(s->out_low + row), *high = (const v4d *)(s->out_high + row);
+        const v4d *price = (const v4d *)(s->axis_price + row), *intercept = (const v4d *)(s->block_intercept + row);
+        const double *c_i = s->block_coef + AT(b, n * m, 0) + (size_t)i * m * LEAF_BLOCK;
+        const v4d ri = splat(r[i]), weight = splat(q * s->v[i]), root_v = splat(s->root_v[i]);
+        for (int h = 0; h < HALVES; h++) {
+            v4d e = intercept[h] - ri, fixed = splat(0.0);   /* e_i at d0; the immutable features' part of it */
+            for (int j = 0; j < m; j++) {
+                v4d term = ((const v4d *)(c_i + (size_t)j * LEAF_BLOCK))[h] * near[j][h];
+                e += term;
+                if (s->immutable[j]) fixed += term;
+            }
+            v4d gap = vmax(vmax(low[h] + fixed - ri, ri - high[h] - fixed), splat(0.0));
+            interval[h] += weight * gap * gap;
+            v4d size = root_v * vabs(e), p = price[h];
+            v4d huber = select(splat(2 * q) * size <= p, splat(q) * size * size, p * size - p * p * splat(0.25 / q));
+            axis[h] = vmax(axis[h], huber);
+        }
+    }
+    for (int h = 0; h < HALVES; h++) {
+        v4d out = total[h] + vmax(interval[h], axis[h]);
+        memcpy(bound + 4 * h, &out, sizeof(out));
+    }
+}
+
+/* One state: entries (blocks, then their leaves) tightened and leaves solved exactly,
+   lowest bound first, until no bound is below the k-th best J. */
+static void search_state(const Search *s, int state, Scratch *w) {
+    const int m = s->m, n = s->n, L = s->L, k = s->k, B = s->B;
+    const float *x = s->x + (size_t)state * m, *r = s->r + (size_t)state * n;
     float *best_x = s->x_cf + (size_t)state * k * m;
     int32_t *best_leaf = s->leaf_out + (size_t)state * k;
     float *best_j = s->objective + (size_t)state * k;
@@ -599,11 +670,40 @@ static void search_state(const Search *s, int state, Scratch *w) {
         best_exact[q] = INFINITY;
         for (int j = 0; j < m; j++) best_x[q * m + j] = NAN;
     }
-    int32_t *counts = s->counts + (size_t)state * 3;
-    counts[0] = counts[1] = counts[2] = 0;
+    int32_t *counts = s->counts + (size_t)state * 4;
+    counts[0] = counts[1] = counts[2] = counts[3] = 0;
+    int feasible = 0, size = 0;
+    double bound[LEAF_BLOCK];
+    if (s->bounds_only) {   /* every leaf's bound, as a search would open every block */
+        for (int b = 0; b < B; b++) {
+            leaf_bounds(s, x, r, b, bound);
+            for (int t = 0; t < LEAF_BLOCK; t++) feasible |= bound[t] < INFINITY;
+        }
+        counts[0] = L;
+        s->any_feasible[state] = (uint8_t)feasible;
+        return;
+    }
+    block_bounds(s, x, r, w->block_bound);
+    for (int b = 0; b < B; b++)
+        if (w->block_bound[b] < INFINITY) w->heap[size++] = (Entry){w->block_bound[b] * SLACK, L + b};
+    for (int i = size / 2 - 1; i >= 0; i--) sift_down(w->heap, size, i);
     LeafProblem p;
     while (size > 0 && w->heap[0].bound < best_exact[k - 1]) {
         const Entry top = w->heap[0];
+        if (top.leaf >= L) {   /* a block: its leaves' bounds, those below the k-th best J kept */
+            const int b = top.leaf - L;
+            heap_pop(w->heap, &size);
+            leaf_bounds(s, x, r, b, bound);
+            for (int t = 0; t < LEAF_BLOCK && b * LEAF_BLOCK + t < L; t++) {
+                counts[0]++;
+                feasible |= bound[t] < INFINITY;
+                double kept = MAX(bound[t] * SLACK, top.bound);
+                if (!(kept < best_exact[k - 1])) continue;
+                w->tier[b * LEAF_BLOCK + t] = 0;
+                heap_push(w->heap, &size, (Entry){kept, b * LEAF_BLOCK + t});
+            }
+            continue;
+        }
         const int leaf = top.leaf;
         double *start = w->start + (size_t)leaf * m;
         leaf_problem(s, leaf, x, r, &p);
@@ -614,7 +714,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
             } else {
                 coordinate_descent(s, &p, start, REFINE_SWEEPS);
             }
-            counts[w->tier[leaf]]++;
+            counts[1 + w->tier[leaf]]++;
             w->tier[leaf]++;
             w->heap[0].bound = MAX(top.bound, bound_along(s, &p, start) * SLACK);   /* it stays, maybe lower */
             sift_down(w->heap, size, 0);
@@ -628,7 +728,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
             memcpy(d, start, sizeof(double) * m);
             solve_leaf(s, &p, d);
         }
-        counts[2]++;
+        counts[3]++;
         /* Round to float32 inside the box; features that barely moved stay at x. */
         float point[MAX_M];
         double moved[MAX_M];
@@ -654,34 +754,29 @@ static void search_state(const Search *s, int state, Scratch *w) {
         best_leaf[q] = leaf;
         memcpy(best_x + q * m, point, sizeof(float) * m);
     }
+    s->any_feasible[state] = (uint8_t)(feasible || best_exact[0] < INFINITY);
 }
 
 typedef struct {
     const Search *search;
     int begin, end;
     int failed;
-} Block;
+} Share;   /* a thread's contiguous states */
 
-static void *run_block(void *arg) {
-    Block *b = (Block *)arg;
-    const Search *s = b->search;
-    Scratch w = {malloc(sizeof(double) * s->L), malloc(sizeof(Entry) * s->L), malloc(s->L),
-                 malloc(sizeof(double) * (size_t)s->L * s->m), calloc((size_t)s->L * s->n, sizeof(double)),
-                 calloc((size_t)s->L8 * s->m, sizeof(double)), malloc(sizeof(double) * s->L),
-                 malloc(sizeof(double) * s->L8)};
-    if (!w.bound || !w.heap || !w.tier || !w.start || !w.shift || !w.near || !w.interval || !w.axis) {
-        b->failed = 1;
+static void *run_share(void *arg) {
+    Share *share = (Share *)arg;
+    const Search *s = share->search;
+    Scratch w = {malloc(sizeof(Entry) * (size_t)(s->B + s->L)), malloc(s->L), malloc(sizeof(double) * (size_t)s->L * s->m),
+                 malloc(sizeof(double) * s->B)};
+    if (!w.heap || !w.tier || !w.start || !w.block_bound) {
+        share->failed = 1;
     } else {
-        for (int state = b->begin; state < b->end; state++) search_state(s, state, &w);
+        for (int state = share->begin; state < share->end; state++) search_state(s, state, &w);
     }
-    free(w.bound);
     free(w.heap);
     free(w.tier);
     free(w.start);
-    free(w.shift);
-    free(w.near);
-    free(w.interval);
-    free(w.axis);
+    free(w.block_bound);
     return NULL;
 }
 
@@ -698,60 +793,44 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
                 .change_tol = change_tol, .immutable = immutable, .beta = beta, .x_cf = x_cf,
                 .leaf_out = leaf_out, .objective = objective, .any_feasible = any_feasible, .counts = counts,
                 .bounds_only = bounds_only};
-    s.hessian = malloc(sizeof(double) * (size_t)L * m * m);
-    s.out_low = malloc(sizeof(double) * (size_t)L * n);
-    s.out_high = malloc(sizeof(double) * (size_t)L * n);
-    s.lowerT = malloc(sizeof(double) * (size_t)L * m);
-    s.upperT = malloc(sizeof(double) * (size_t)L * m);
-    s.closed = malloc(sizeof(double) * (size_t)L);
-    s.L8 = (L + LEAF_BLOCK - 1) / LEAF_BLOCK * LEAF_BLOCK;
-    s.coefT = calloc((size_t)n * m * s.L8, sizeof(double));
-    s.interceptT = calloc((size_t)n * s.L8, sizeof(double));
-    s.axis_price = calloc((size_t)n * s.L8, sizeof(double));
-    s.columns = malloc(sizeof(double) * (size_t)L * m * n);
-    s.weighted_columns = malloc(sizeof(double) * (size_t)L * m * n);
-    s.descent_gain = malloc(sizeof(double) * (size_t)L * m);
-    s.descent_shrink = malloc(sizeof(double) * (size_t)L * m);
-    for (int j = 0; j < m; j++) s.any_immutable |= immutable[j] != 0;
-    for (int i = 0; i < n; i++) s.root_v[i] = sqrt((double)v[i]);
+    s.B = (L + LEAF_BLOCK - 1) / LEAF_BLOCK;
+    const size_t slots = (size_t)s.B * LEAF_BLOCK;
+    struct { double **table; size_t size; } tables[] = {
+        {&s.hessian, (size_t)L * m * m}, {&s.inverse_curvature, (size_t)L * m}, {&s.descent_shrink, (size_t)L * m},
+        {&s.box_low, slots * m}, {&s.box_high, slots * m}, {&s.block_coef, slots * n * m},
+        {&s.block_intercept, slots * n}, {&s.out_low, slots * n}, {&s.out_high, slots * n},
+        {&s.axis_price, slots * n}, {&s.closed, slots}, {&s.hull_low, (size_t)s.B * m},
+        {&s.hull_high, (size_t)s.B * m}, {&s.hull_out_low, (size_t)s.B * n}, {&s.hull_out_high, (size_t)s.B * n},
+        {&s.hull_closed, (size_t)s.B}};
+    const int num_tables = sizeof(tables) / sizeof(tables[0]);
     int status = 0;
-    if (!s.hessian || !s.out_low || !s.out_high || !s.lowerT || !s.upperT || !s.closed || !s.descent_gain
-        || !s.descent_shrink || !s.coefT || !s.interceptT || !s.axis_price || !s.columns
-        || !s.weighted_columns) {
-        status = 2;
-    } else {
+    for (int t = 0; t < num_tables; t++) {   /* 64-byte aligned (whole blocks of leaves are vectors), zeroed */
+        size_t bytes = (tables[t].size * sizeof(double) + 63) / 64 * 64;
+        if ((*tables[t].table = aligned_alloc(64, bytes ? bytes : 64))) memset(*tables[t].table, 0, bytes);
+        else status = 2;
+    }
+    for (int i = 0; i < n; i++) s.root_v[i] = sqrt((double)v[i]);
+    if (!status) {
         precompute_leaves(&s);
         if (threads < 1) threads = 1;
         if (threads > S) threads = S > 0 ? S : 1;
-        Block blocks[256];
+        if (threads > 256) threads = 256;
+        Share shares[256];
         pthread_t ids[256];
         int joined[256] = {0};
-        if (threads > 256) threads = 256;
         for (int t = 0; t < threads; t++)
-            blocks[t] = (Block){&s, (int)((int64_t)S * t / threads), (int)((int64_t)S * (t + 1) / threads), 0};
+            shares[t] = (Share){&s, (int)((int64_t)S * t / threads), (int)((int64_t)S * (t + 1) / threads), 0};
         for (int t = 1; t < threads; t++) {
-            joined[t] = pthread_create(&ids[t], NULL, run_block, &blocks[t]) == 0;
-            if (!joined[t]) run_block(&blocks[t]);   /* no thread: this one does it */
+            joined[t] = pthread_create(&ids[t], NULL, run_share, &shares[t]) == 0;
+            if (!joined[t]) run_share(&shares[t]);   /* no thread: this one does it */
         }
-        run_block(&blocks[0]);
+        run_share(&shares[0]);
         for (int t = 1; t < threads; t++)
             if (joined[t]) pthread_join(ids[t], NULL);
         for (int t = 0; t < threads; t++)
-            if (blocks[t].failed) status = 2;
+            if (shares[t].failed) status = 2;
     }
-    free(s.hessian);
-    free(s.out_low);
-    free(s.out_high);
-    free(s.lowerT);
-    free(s.upperT);
-    free(s.closed);
-    free(s.descent_gain);
-    free(s.descent_shrink);
-    free(s.coefT);
-    free(s.interceptT);
-    free(s.axis_price);
-    free(s.columns);
-    free(s.weighted_columns);
+    for (int t = 0; t < num_tables; t++) free(*tables[t].table);
     return status;
 }
 
