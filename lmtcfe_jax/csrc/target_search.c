@@ -15,7 +15,7 @@
    lmtcfe_jax.solve.active_set, from the box point nearest x); the point returned is
    rounded to float32 inside the box, and its J evaluated there in float64.
 
-   States are split into contiguous blocks over threads; a state's result depends on
+   States are dealt to threads a few at a time; a state's result depends on
    nothing but its own inputs. Built by setup.py as lmtcfe_jax._native and called from the
    compiled program as an XLA FFI custom call (lmtcfe_target_search_ffi, registered by
    lmtcfe_jax.native). */
@@ -149,7 +149,7 @@ static void output_gradient(const Search *s, const LeafProblem *p, double *grad0
 }
 
 /* The free block's Newton point: H_FF t_F = rhs_F, with a tiny ridge (the block is singular
-   when more features are free than there are outputs) and two refinements against the
+   when more features are free than there are outputs) and up to two refinements against the
    exact system. Fills t on the free coordinates. */
 static void free_block_solve(int m, const double *hessian, const int *free_idx, int f, const double *rhs,
                              double *t) {
@@ -167,12 +167,17 @@ static void free_block_solve(int m, const double *hessian, const int *free_idx, 
         ridge *= 100;
     }
     cholesky_solve(factor, f, rhs, sol);
-    for (int round = 0; round < 2; round++) {
+    double size = 0;
+    for (int a = 0; a < f; a++) size = MAX(size, fabs(rhs[a]));
+    for (int round = 0; round < 2; round++) {   /* refined only where the residual is not float64 rounding */
+        double worst = 0;
         for (int a = 0; a < f; a++) {
             double t2 = rhs[a];
             for (int b = 0; b < f; b++) t2 -= block[a * f + b] * sol[b];
             res[a] = t2;
+            worst = MAX(worst, fabs(t2));
         }
+        if (worst <= 1e-14 * size) break;
         cholesky_solve(factor, f, res, corr);
         for (int a = 0; a < f; a++) sol[a] += corr[a];
     }
@@ -474,13 +479,11 @@ static void coordinate_descent(const Search *s, const LeafProblem *p, double *d,
         for (int k = 0; k < m; k++) gradient[k] += p->hessian[j * m + k] * d[j];
     for (int sweep = 0, moving = 1; sweep < sweeps && moving; sweep++) {
         moving = 0;   /* a sweep that moves no coordinate by a thousandth of its change tolerance ends it */
-        for (int j = 0; j < m; j++) {
-            if (p->inverse_curvature[j] == 0) continue;
+        for (int j = 0; j < m; j++) {   /* without branches (their outcomes are data: mispredicted) */
             double free = d[j] - p->inverse_curvature[j] * gradient[j], shrink = p->descent_shrink[j];
-            double next = free > shrink ? free - shrink : free < -shrink ? free + shrink : 0.0;
+            double next = free - MIN(MAX(free, -shrink), shrink);   /* soft threshold; d_j where H_jj = 0 */
             next = MIN(MAX(next, p->dl[j]), p->du[j]);
             double change = next - d[j];
-            if (change == 0) continue;
             const double *column = p->hessian + j * m;   /* H is symmetric */
             for (int k = 0; k < m; k++) gradient[k] += column[k] * change;
             d[j] = next;
@@ -757,11 +760,15 @@ static void search_state(const Search *s, int state, Scratch *w) {
     s->any_feasible[state] = (uint8_t)(feasible || best_exact[0] < INFINITY);
 }
 
+/* States are dealt to the threads a few at a time as they finish (a state's result
+   depends on nothing but its own inputs: which thread solves it does not matter). */
+#define STATES_PER_DEAL 8
+
 typedef struct {
     const Search *search;
-    int begin, end;
+    int *next;       /* the first state not yet dealt (shared, atomic) */
     int failed;
-} Share;   /* a thread's contiguous states */
+} Share;
 
 static void *run_share(void *arg) {
     Share *share = (Share *)arg;
@@ -771,7 +778,12 @@ static void *run_share(void *arg) {
     if (!w.heap || !w.tier || !w.start || !w.block_bound) {
         share->failed = 1;
     } else {
-        for (int state = share->begin; state < share->end; state++) search_state(s, state, &w);
+        for (;;) {
+            int begin = __atomic_fetch_add(share->next, STATES_PER_DEAL, __ATOMIC_RELAXED);
+            if (begin >= s->S) break;
+            int end = MIN(begin + STATES_PER_DEAL, s->S);
+            for (int state = begin; state < end; state++) search_state(s, state, &w);
+        }
     }
     free(w.heap);
     free(w.tier);
@@ -816,10 +828,11 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
         if (threads > S) threads = S > 0 ? S : 1;
         if (threads > 256) threads = 256;
         Share shares[256];
+        int next = 0;
         pthread_t ids[256];
         int joined[256] = {0};
         for (int t = 0; t < threads; t++)
-            shares[t] = (Share){&s, (int)((int64_t)S * t / threads), (int)((int64_t)S * (t + 1) / threads), 0};
+            shares[t] = (Share){&s, &next, 0};
         for (int t = 1; t < threads; t++) {
             joined[t] = pthread_create(&ids[t], NULL, run_share, &shares[t]) == 0;
             if (!joined[t]) run_share(&shares[t]);   /* no thread: this one does it */
