@@ -24,7 +24,8 @@ tree baked in as a constant runs faster, and would flatter the parts):
 * ``black_box_ms``: one call of the policy on the batch;
 * ``native``: the search as explain runs it on the CPU, in the native kernel
   (:mod:`lmtcfe_jax.native`): ``search_us_per_state`` (the kernel alone, all threads),
-  ``bounds_us_per_state`` (its interval-bound pass over every leaf), and per state the
+  ``bounds_us_per_state`` (its bound pass over every leaf, all threads; with its
+  operations per state and achieved G ops/s), and per state the
   leaves it bounded (those in the blocks of leaves it opened), whose bound it refined at
   the nearest box point, refined again after coordinate descent, and solved (means);
   ``explain_pure_jax_ms`` is the whole call with the
@@ -175,14 +176,20 @@ def breakdown(name: str, num_states: int, beta: float, repeats: int) -> dict:
 
 
 def native_breakdown(tree, states, targets, cons, wts, repeats) -> dict:
-    """The native kernel's search alone, and its interval-bound pass alone (µs per state),
-    with the leaves it refines and solves per state."""
-    S = states.shape[0]
+    """The native kernel's search alone, and its bound pass over every leaf alone (µs per
+    state, and the rate of its arithmetic: per leaf 6 m operations for the distance, 2 m
+    for each output's e_i at the nearest point and 16 for its interval and axis terms),
+    with the leaves it bounds, refines and solves per state."""
+    S, m = states.shape
+    n = targets.shape[1]
     search = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1))
     bounds = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1, bounds_only=True))
     counts = np.asarray(search(states, targets)[4]).mean(axis=0)
+    bounds_us = 1e3 * median_ms(lambda: bounds(states, targets), repeats) / S
+    ops_per_state = tree.num_leaves * (6 * m + n * (2 * m + 16))
     return {"search_us_per_state": round(1e3 * median_ms(lambda: search(states, targets), repeats) / S, 2),
-            "bounds_us_per_state": round(1e3 * median_ms(lambda: bounds(states, targets), repeats) / S, 2),
+            "bounds_us_per_state": round(bounds_us, 2), "bounds_ops_per_state": ops_per_state,
+            "bounds_gops_achieved": round(ops_per_state / bounds_us / 1e3, 2),
             "leaves_bounded_mean": round(float(counts[0]), 2),
             "refined_at_nearest_point_mean": round(float(counts[1]), 2),
             "refined_after_descent_mean": round(float(counts[2]), 2), "solved_mean": round(float(counts[3]), 2)}

@@ -261,7 +261,8 @@ def _pipeline(tree, states, target, cons, feature_scale, output_scale, quadratic
     state_leaf = tree.apply(x)
     j_self = _objective_at_state(tree, x, r, state_leaf, wts, quadratic, options.contrast)
     if native.applies(options, tree):
-        x_cf, leaf, obj, any_feasible, _ = native.target_search(tree, x, r, cons, wts, options.num_explanations)
+        x_cf, leaf, obj, any_feasible, _ = native.target_search(tree, x, r, cons, wts, options.num_explanations,
+                                                                band=options.target_band)
     else:
         search = functools.partial(branch_and_bound, tree, cons=cons, wts=wts,
                                    curvature=leaf_curvature(tree.coef, wts.output), options=options)

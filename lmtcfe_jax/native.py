@@ -4,10 +4,11 @@ an XLA FFI custom call (:func:`jax.ffi.ffi_call`: the kernel reads and writes XL
 buffers, no Python on the way).
 
 It answers the same problem as :func:`lmtcfe_jax.branch_and_bound.branch_and_bound` for
-target mode with the paper's objective (no hard band, L0, output bounds or feasibility
-projection), every leaf a candidate: per state, every leaf's lower bound, then exact leaf
-solves (a float64 active-set method) nearest bound first until no bound is below the k-th
-best J. It runs where the program runs on the CPU, unless ``SolverOptions(native=False)``;
+target mode, every leaf a candidate, without L0 or a feasibility projection: the paper's
+objective (no output bounds) or the hard band (within any output bounds). Per state,
+bounds on blocks of leaves, then on their leaves, tightened lazily and lowest first, then
+exact leaf solves (float64: an active-set method, the band's dual simplex) until no bound
+is below the k-th best J. It runs where the program runs on the CPU, unless ``SolverOptions(native=False)``;
 where the kernel was not built (no C compiler at install) explain() runs the pure-JAX
 search, which stays the reference of the tests.
 """
@@ -21,6 +22,7 @@ import os
 import jax
 import jax.numpy as jnp
 
+from lmtcfe_jax.minimal_change import BAND_LP_PIVOT_TOLERANCE, BAND_LP_PIVOTS_PER_VARIABLE, BAND_LP_TOLERANCE
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.problem import Constraints, Weights, input_boxes
 from lmtcfe_jax.tree import FlatTree
@@ -74,15 +76,16 @@ MAX_EXPLANATIONS = 64
 def applies(options: ExplainOptions, tree: FlatTree) -> bool:
     """Whether explain() runs its search in the native kernel with these options."""
     return (available() and options.solver.native and jax.default_backend() == "cpu"
-            and options.mode == "target" and not options.target_band and not options.sparse
-            and not options.output_bounded and options.feasibility is None
+            and options.mode == "target" and not options.sparse
+            and (options.target_band or not options.output_bounded) and options.feasibility is None
             and options.num_candidates == tree.num_leaves and options.num_explanations <= MAX_EXPLANATIONS
             and tree.num_features <= MAX_FEATURES and tree.num_outputs <= MAX_OUTPUTS)
 
 
 def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_explanations: int, *,
-                  bounds_only: bool = False):
-    """The exact target-mode search of S states x (S, m) with targets r (S, n): x_cf
+                  band: bool = False, bounds_only: bool = False):
+    """The exact target-mode search of S states x (S, m) with targets r (S, n), with the
+    hard band (``cons.band`` within the output bounds) where ``band``: x_cf
     (S, k, m), leaf (S, k) int32, J (S, k) float32 (+inf and leaf -1 in slots without an
     explanation), whether any leaf's box is feasible (S,) bool, and per state (S, 4) int32
     the leaves bounded (those in the blocks of leaves opened), the leaves whose bound was
@@ -95,13 +98,20 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
     lower, upper = input_boxes(tree, cons)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     threads = max(1, cores // jax.local_device_count())
-    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, int(bounds_only)], jnp.int32)
+    # The band as bounds on each state's output error (unread without it).
+    e_lower = jnp.maximum(cons.output_lower - r, -cons.band) if band else jnp.zeros_like(r)
+    e_upper = jnp.minimum(cons.output_upper - r, cons.band) if band else jnp.zeros_like(r)
+    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, int(bounds_only), int(band),
+                        BAND_LP_PIVOTS_PER_VARIABLE * (n + m)], jnp.int32)
+    reals = jnp.stack([jnp.asarray(wts.quadratic, jnp.float32), jnp.float32(BAND_LP_TOLERANCE),
+                       jnp.float32(BAND_LP_PIVOT_TOLERANCE)])
     results = (jax.ShapeDtypeStruct((S, k, m), jnp.float32), jax.ShapeDtypeStruct((S, k), jnp.int32),
                jax.ShapeDtypeStruct((S, k), jnp.float32), jax.ShapeDtypeStruct((S,), jnp.uint8),
                jax.ShapeDtypeStruct((S, 4), jnp.int32))
     byte = lambda a: a.astype(jnp.uint8)
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     x_cf, leaf, objective, feasible, counts = jax.ffi.ffi_call(TARGET_NAME, results, vmap_method="sequential")(
-        f32(x), f32(r), f32(lower), f32(upper), byte(tree.leaf_mask), f32(tree.coef), f32(tree.intercept),
-        f32(wts.feature), f32(wts.output), f32(wts.change_tol), byte(cons.immutable), f32(wts.quadratic), params)
+        f32(x), f32(r), f32(e_lower), f32(e_upper), f32(lower), f32(upper), byte(tree.leaf_mask), f32(tree.coef),
+        f32(tree.intercept), f32(wts.feature), f32(wts.output), f32(wts.change_tol), byte(cons.immutable), reals,
+        params)
     return x_cf, leaf, objective, feasible != 0, counts

@@ -9,6 +9,7 @@ import pytest
 from scipy.optimize import Bounds, LinearConstraint, milp
 
 from lmtcfe_jax import FlatTree, Status, branch_and_bound, explain
+from lmtcfe_jax.solve import SolverOptions
 from lmtcfe_jax.synthetic import fit_tree, make_function
 
 RELATIVE = 1e-5
@@ -137,8 +138,11 @@ BAND_CASES = [(case, (0.5,) * case[2]) for case in CASES[:4]] + [
     ((8, 5, 4, 30, 0.0, None), (0.2, -0.2, 0.2, -0.2))]
 
 
+@pytest.mark.parametrize("native", [True, False], ids=["native", "pure-jax"])
 @pytest.mark.parametrize("case, shift", BAND_CASES)
-def test_target_band_equals_the_lp_over_every_leaf(case, shift):
+def test_target_band_equals_the_lp_over_every_leaf(case, shift, native):
+    """Without L0 the CPU's default runs the band in the native kernel; both searches
+    (and with L0 the pure-JAX one) equal the LP/MILP reference."""
     (seed, m, n, leaves, lam, imm) = case
     tree = _tree(m, n, leaves, seed)
     rng = np.random.default_rng(seed + 10)
@@ -148,7 +152,7 @@ def test_target_band_equals_the_lp_over_every_leaf(case, shift):
     tol = 0.1
     immutable = np.zeros(m, bool) if imm is None else np.isin(np.arange(m), imm)
     result = explain(tree, states, mode="target", target=target, target_band=True, target_tolerance=tol,
-                     sparsity=lam, immutable=imm)
+                     sparsity=lam, immutable=imm, solver=SolverOptions(native=native))
     w = 1.0 / np.asarray(tree.feature_scale, np.float64)
     half = tol * np.asarray(tree.output_scale, np.float64)
     for b in range(len(states)):
@@ -321,7 +325,7 @@ def test_nearest_leaves_first_equal_every_leaf(monkeypatch):
         "change": (change_tree, dict(mode="change", min_change=0.3 * np.asarray(change_tree.output_scale),
                                      change_direction="up")),
         "band": (band_tree, dict(mode="target", target_band=True, target=np.asarray(band_tree.predict(states[::-1])),
-                                 target_tolerance=0.2)),
+                                 target_tolerance=0.2, solver=SolverOptions(native=False))),   # the pure-JAX search's
     }
     for name, (t, kwargs) in runs.items():
         results = {}
@@ -433,7 +437,7 @@ def test_a_step_with_few_open_pairs_solves_them_in_few_lanes(monkeypatch):
     tree = _tree(4, 3, 40, 23)
     states = np.random.default_rng(23).uniform(-1, 1, (1200, 4)).astype(np.float32)
     band = dict(mode="target", target_band=True, target=np.asarray(tree.predict(states[:1]))[0] + 0.2,
-                support="data")
+                support="data", solver=SolverOptions(native=False))   # the pure-JAX search's steps
     options = _checked(tree, states, **band)[1]
     assert options.state_chunk * options.leaf_chunk // branch_and_bound.FEW_SLOTS_SHARE >= \
         branch_and_bound.FEW_LANES_MIN

@@ -1,7 +1,8 @@
 """The native kernel of target mode's search (lmtcfe_jax.native) against the pure-JAX
 search it replaces on the CPU: built and used where it applies, the same optima (J never
-above the pure-JAX search's, which the exactness tests hold to float64 references), the
-same statuses, and a state's result independent of its batch and of the threads."""
+above the pure-JAX search's, which the exactness tests hold to float64 references; the
+hard band's D equal to it), the same statuses, and a state's result independent of its
+batch and of the threads."""
 
 from __future__ import annotations
 
@@ -37,6 +38,10 @@ def test_the_kernel_is_built_and_runs_target_mode_searches():
                          (dict(mode="target", target=np.zeros(2), solver=PURE_JAX), False),
                          (dict(mode="target", target=np.zeros(2), sparsity=0.1), False),
                          (dict(mode="target", target=np.zeros(2), candidates=4), False),
+                         (dict(mode="target", target=np.zeros(2), output_bounds=(-1.0, 1.0)), False),
+                         (dict(mode="target", target=np.zeros(2), target_band=True), True),
+                         (dict(mode="target", target=np.zeros(2), target_band=True, output_bounds=(-1.0, 1.0)), True),
+                         (dict(mode="target", target=np.zeros(2), target_band=True, sparsity=0.1), False),
                          (dict(mode="contrast"), False)]:
         _, options = checked_inputs(tree, states, **{**_defaults(), **kwargs})
         assert native.applies(options, tree) == used, kwargs
@@ -71,6 +76,38 @@ def test_the_kernel_finds_the_pure_jax_searchs_optimum_on_the_docking_tree(beta,
                                       np.broadcast_to(states[:, None], x_cf.shape)[valid][:, immutable])
     if k > 1:   # best first, in distinct leaves
         assert np.all(np.diff(np.where(np.isfinite(j_fast), j_fast, np.inf), axis=1) >= 0)
+        assert all(len(set(row[row >= 0])) == (row >= 0).sum() for row in leaf)
+
+
+@pytest.mark.parametrize("immutable, k, bounded", [(None, 1, False), ([2, 5], 3, True)])
+def test_the_kernels_band_finds_the_pure_jax_searchs_optimum_on_the_docking_tree(immutable, k, bounded):
+    """The hard band (within output bounds where given): the same statuses, D equal to
+    the pure-JAX search's to its float32 rounding, x' in its leaf, within the band, with
+    the immutables unchanged; k best in distinct leaves, best first."""
+    tree, states, target = _docking_problem(512, seed=7)
+    kwargs = dict(mode="target", target=target, target_band=True, target_tolerance=0.2, immutable=immutable,
+                  num_explanations=k)
+    if bounded:   # the first output (the bow thruster's force) above its 20th percentile
+        y = np.asarray(tree.predict(states))
+        kwargs["output_bounds"] = (np.where(np.arange(y.shape[1]) == 0, np.quantile(y[:, 0], 0.2), -np.inf), np.inf)
+    fast, reference = explain(tree, states, **kwargs), explain(tree, states, solver=PURE_JAX, **kwargs)
+    np.testing.assert_array_equal(np.asarray(fast.status), np.asarray(reference.status))
+    d_fast, d_ref = np.asarray(fast.objective, np.float64), np.asarray(reference.objective, np.float64)
+    finite = np.isfinite(d_ref)
+    np.testing.assert_array_equal(np.isfinite(d_fast), finite)
+    assert finite[:, 0].mean() > 0.15
+    # The kernel's LP in float64, the pure-JAX one in float32: never above it beyond that
+    # rounding, and equal to it almost everywhere.
+    assert np.all(d_fast[finite] <= d_ref[finite] * (1 + 1e-5) + 1e-7)
+    assert np.mean(np.abs(d_fast[finite] - d_ref[finite]) <= 1e-5 * d_ref[finite] + 1e-7) >= 0.98
+    x_cf, leaf, valid = np.asarray(fast.x_cf), np.asarray(fast.leaf), np.asarray(fast.valid)
+    np.testing.assert_array_equal(np.asarray(tree.apply(x_cf[valid])), leaf[valid])
+    assert np.all(np.asarray(fast.margin_tree)[valid] >= -1e-5)
+    if immutable is not None:
+        np.testing.assert_array_equal(x_cf[valid][:, immutable],
+                                      np.broadcast_to(states[:, None], x_cf.shape)[valid][:, immutable])
+    if k > 1:
+        assert np.all(np.diff(np.where(np.isfinite(d_fast), d_fast, 1e30), axis=1) >= 0)   # (empty slots last)
         assert all(len(set(row[row >= 0])) == (row >= 0).sum() for row in leaf)
 
 

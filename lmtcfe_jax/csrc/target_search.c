@@ -59,6 +59,11 @@ typedef struct {
     const float *w, *v, *change_tol;    /* (m,), (n,), (m,) */
     const uint8_t *immutable;           /* (m,) */
     double beta;
+    /* The hard band (target_band): J is the weighted L1 distance alone, subject to
+       e_lower <= e <= e_upper (the band within the output bounds), per state (S, n). */
+    int band, lp_max_pivots;
+    const float *e_lower, *e_upper;
+    double lp_tolerance, lp_pivot_tolerance;
     /* per leaf, shared: */
     double *hessian;                    /* (L, m, m) 2 beta C^T V C */
     double *inverse_curvature, *descent_shrink;  /* (L, m) coordinate descent's 1 / H_jj, w_j / H_jj (0: H_jj = 0) */
@@ -69,6 +74,7 @@ typedef struct {
     double *block_intercept;            /* (B, n, LEAF_BLOCK) */
     double *out_low, *out_high;         /* (B, n, LEAF_BLOCK) b + range of C x' over the box's mutable features */
     double *axis_price;                 /* (B, n, LEAF_BLOCK) min over mutable j of w_j / |V_i^1/2 C_ij| (inf: none) */
+    double *band_price;                 /* (B, n, LEAF_BLOCK) min over mutable j of w_j / |C_ij| (inf: none) */
     double *closed;                     /* (B, LEAF_BLOCK) 0 for a real leaf whose mutable box is non-empty, else inf */
     /* each block's hull, blocks last: */
     double *hull_low, *hull_high;       /* (m, B) */
@@ -125,10 +131,15 @@ typedef struct {
     double dl[MAX_M], du[MAX_M], e0[MAX_N];
 } LeafProblem;
 
-/* f(d) = sum_j w_j |d_j| + beta sum_i v_i (e0_i + (C d)_i)^2 */
-static double leaf_objective(const Search *s, const float *coef, const double *e0, const double *d) {
+static double weighted_distance(const Search *s, const double *d) {
     double total = 0;
     for (int j = 0; j < s->m; j++) total += s->w[j] * fabs(d[j]);
+    return total;
+}
+
+/* f(d) = sum_j w_j |d_j| + beta sum_i v_i (e0_i + (C d)_i)^2 */
+static double leaf_objective(const Search *s, const float *coef, const double *e0, const double *d) {
+    double total = weighted_distance(s, d);
     double out = 0;
     for (int i = 0; i < s->n; i++) {
         double e = e0[i];
@@ -327,6 +338,7 @@ static void precompute_leaves(Search *s) {
             for (int i = 0; i < n; i++) {
                 const size_t at = AT(blk, n, t) + (size_t)i * LEAF_BLOCK;
                 double low = s->intercept[l * n + i], high = low, full_low = low, full_high = low, price = INFINITY;
+                double unit_price = INFINITY;
                 for (int j = 0; j < m; j++) {
                     double cij = c[i * m + j], rate = s->root_v[i] * fabs(cij);
                     s->block_coef[(AT(blk, n * m, t)) + ((size_t)i * m + j) * LEAF_BLOCK] = cij;
@@ -338,11 +350,13 @@ static void precompute_leaves(Search *s) {
                     low += MIN(a, b);
                     high += MAX(a, b);
                     if (rate > 0) price = MIN(price, s->w[j] / rate);
+                    unit_price = MIN(unit_price, s->w[j] / fabs(cij));
                 }
                 s->block_intercept[at] = s->intercept[l * n + i];
                 s->out_low[at] = low;
                 s->out_high[at] = high;
                 s->axis_price[at] = price;
+                s->band_price[at] = unit_price;
                 if (open) {   /* immutable features move over the box here: the hull holds for any x_j in it */
                     s->hull_out_low[(size_t)i * B + blk] = MIN(s->hull_out_low[(size_t)i * B + blk], full_low);
                     s->hull_out_high[(size_t)i * B + blk] = MAX(s->hull_out_high[(size_t)i * B + blk], full_high);
@@ -523,6 +537,166 @@ static void one_output_minimiser(const Search *s, const LeafProblem *p, double *
     }
 }
 
+/* The band: the least weighted L1 cost, beyond the box point nearest x (d0), of moving
+   g = g0 + c . (d - d0) into [lo, hi] within the box: a fractional knapsack, the
+   coordinates in order of price w_j / |c_j| (as lmtcfe_jax.minimal_change.knapsack_costs);
+   +inf where the box has not the room. */
+static double knapsack_cost(const Search *s, const double *c, double g0, double lo, double hi, const double *d0,
+                            const double *dl, const double *du) {
+    const int m = s->m;
+    if (!(lo <= hi)) return INFINITY;
+    const int down = g0 > hi;
+    const double shortfall = g0 < lo ? lo - g0 : down ? g0 - hi : 0.0;
+    if (!(shortfall > 0)) return 0.0;
+    double price[MAX_M], room[MAX_M], total = 0;
+    for (int j = 0; j < m; j++) {
+        double cj = down ? -c[j] : c[j];
+        double reach = cj > 0 ? du[j] - d0[j] : cj < 0 ? d0[j] - dl[j] : 0.0;
+        room[j] = fabs(cj) * reach;
+        price[j] = room[j] > 0 ? s->w[j] / fabs(cj) : 0.0;
+        total += room[j];
+    }
+    if (total < shortfall * (1 - 1e-9)) return INFINITY;   /* (a relative slack: the LP decides the edge) */
+    int count = sort_by_price(price, room, m);
+    double filled = 0, extra = 0;
+    for (int a = 0; a < count; a++) {
+        extra += price[a] * MIN(MAX(shortfall - filled, 0.0), room[a]);
+        filled += room[a];
+    }
+    return extra;
+}
+
+/* The band's relaxation in a leaf, a lower bound on its LP (as the pure-JAX search's
+   _leaf_optima): the distance to the box plus the larger of every output's band alone
+   and, with several outputs, of the missed bands summed into one, weighted by how far
+   each is missed at d0 (u . e >= sum_i u_i times the edge it must reach). */
+static double band_relaxation(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper) {
+    const int m = s->m, n = s->n;
+    double d0[MAX_M], c[MAX_M], combined[MAX_M] = {0}, distance = 0, best = 0, g_combined = 0, edge = 0;
+    for (int j = 0; j < m; j++) {
+        d0[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
+        distance += s->w[j] * fabs(d0[j]);
+    }
+    for (int i = 0; i < n; i++) {
+        const double lo = e_lower[i], hi = e_upper[i];
+        double g = p->e0[i];
+        for (int j = 0; j < m; j++) {
+            c[j] = p->coef[i * m + j];
+            g += c[j] * d0[j];
+        }
+        best = MAX(best, knapsack_cost(s, c, g, lo, hi, d0, p->dl, p->du));
+        double u = lo > hi ? 0.0 : g < lo ? s->v[i] * (lo - g) : g > hi ? -s->v[i] * (g - hi) : 0.0;
+        edge += u > 0 ? u * lo : u < 0 ? u * hi : 0.0;
+        g_combined += u * g;
+        for (int j = 0; j < m; j++) combined[j] += u * c[j];
+    }
+    if (n > 1) best = MAX(best, knapsack_cost(s, combined, g_combined, edge, INFINITY, d0, p->dl, p->du));
+    return distance + best;
+}
+
+/* The band's LP in a leaf: the nearest d (weighted L1) of the box with e_lower <= e0 +
+   C d <= e_upper, by the bounded dual simplex of lmtcfe_jax.minimal_change.solve_band_lps
+   (its steps, in float64): from d0 (every move's reduced cost w_j >= 0: dual feasible)
+   the variables are the moves up p and down q from d0 and the errors s = e(d0) + C (p - q),
+   the basis the errors at first; each pivot brings the most violated error (in output
+   scales) to its band's edge by the move of least reduced cost per unit of it. Returns
+   1 with d (m,) where optimal, 0 where no point of the box meets the band (or the pivots
+   ran out). */
+#define MAX_COLUMNS (2 * MAX_M + MAX_N)
+
+static int band_lp(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper, double *d) {
+    const int m = s->m, n = s->n, N = 2 * m + n;
+    double d0[MAX_M], low[MAX_COLUMNS], high[MAX_COLUMNS], scale[MAX_COLUMNS], reduced[MAX_COLUMNS];
+    double tableau[MAX_N][MAX_COLUMNS], value[MAX_N], row_low[MAX_N], row_high[MAX_N], row_scale[MAX_N];
+    uint8_t movable[MAX_COLUMNS], basic[MAX_COLUMNS], at_upper[MAX_COLUMNS];
+    int basis[MAX_N];
+    for (int j = 0; j < m; j++) {
+        d0[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
+        low[j] = low[m + j] = 0;
+        high[j] = p->du[j] - d0[j];
+        high[m + j] = d0[j] - p->dl[j];
+        scale[j] = scale[m + j] = 1 / (double)s->w[j];
+        reduced[j] = reduced[m + j] = s->w[j];
+    }
+    for (int i = 0; i < n; i++) {
+        const int col = 2 * m + i;
+        low[col] = row_low[i] = e_lower[i];
+        high[col] = row_high[i] = e_upper[i];
+        scale[col] = row_scale[i] = 1 / s->root_v[i];
+        reduced[col] = 0;
+        double e = p->e0[i];
+        for (int j = 0; j < m; j++) {
+            const double c = p->coef[i * m + j];
+            tableau[i][j] = -c;
+            tableau[i][m + j] = c;
+            e += c * d0[j];
+        }
+        for (int k = 0; k < n; k++) tableau[i][2 * m + k] = k == i;
+        value[i] = e;
+        basis[i] = col;
+    }
+    for (int j = 0; j < N; j++) {
+        movable[j] = high[j] > low[j];
+        basic[j] = j >= 2 * m;
+        at_upper[j] = 0;
+    }
+    int optimal = 0;
+    for (int pivot = 0;; pivot++) {
+        int r = 0;
+        double worst = -INFINITY, below_r = 0, above_r = 0;
+        for (int i = 0; i < n; i++) {
+            double below = (row_low[i] - value[i]) / row_scale[i], above = (value[i] - row_high[i]) / row_scale[i];
+            double violation = MAX(below, above);
+            if (violation > worst) { worst = violation; r = i; below_r = below; above_r = above; }
+        }
+        if (worst <= s->lp_tolerance) { optimal = 1; break; }
+        if (pivot == s->lp_max_pivots) break;
+        const int rising = below_r >= above_r;
+        const double *row = tableau[r];
+        double big = 0;
+        for (int j = 0; j < N; j++) big = MAX(big, fabs(row[j]));
+        big *= s->lp_pivot_tolerance;
+        int entering = -1;
+        double least = INFINITY;
+        for (int j = 0; j < N; j++) {
+            double alpha = rising ? -row[j] : row[j];   /* > 0: raising it moves the row its way */
+            if (!movable[j] || basic[j] || !(at_upper[j] ? alpha < -big : alpha > big)) continue;
+            double ratio = fabs(reduced[j]) / fabs(alpha);
+            if (ratio < least) { least = ratio; entering = j; }
+        }
+        if (entering < 0) break;   /* no move can fix the row: the box does not meet the band */
+        const int j = entering, leaving = basis[r];
+        const double edge = rising ? row_low[r] : row_high[r], pivot_entry = row[j];
+        const double step = (value[r] - edge) / pivot_entry;
+        double new_row[MAX_COLUMNS];
+        for (int c = 0; c < N; c++) new_row[c] = row[c] / pivot_entry;
+        for (int i = 0; i < n; i++) {
+            if (i == r) continue;
+            const double factor = tableau[i][j];
+            value[i] -= factor * step;
+            for (int c = 0; c < N; c++) tableau[i][c] -= factor * new_row[c];
+        }
+        value[r] = (at_upper[j] ? high[j] : low[j]) + step;
+        memcpy(tableau[r], new_row, sizeof(double) * N);
+        const double reduced_j = reduced[j];
+        for (int c = 0; c < N; c++) reduced[c] -= reduced_j * new_row[c];
+        reduced[j] = 0;
+        row_low[r] = low[j];
+        row_high[r] = high[j];
+        row_scale[r] = scale[j];
+        basis[r] = j;
+        basic[j] = 1;
+        basic[leaving] = 0;
+        at_upper[leaving] = !rising;
+    }
+    if (!optimal) return 0;
+    double move[MAX_COLUMNS];
+    for (int j = 0; j < N; j++) move[j] = at_upper[j] ? high[j] : low[j];
+    for (int i = 0; i < n; i++) move[basis[i]] = value[i];
+    for (int j = 0; j < m; j++) d[j] = MIN(MAX(d0[j] + move[j] - move[m + j], p->dl[j]), p->du[j]);
+    return 1;
+}
+
 /* A binary min-heap of (bound, leaf), ties to the lower leaf. */
 typedef struct { double bound; int leaf; } Entry;
 
@@ -576,10 +750,12 @@ typedef struct {
 #define SLACK (1 - 1e-12)
 
 /* Every block's bound: the weighted L1 distance to the hull of its leaves' boxes (+inf
-   where an immutable feature's value lies outside it) plus beta sum_i v_i times the
-   squared distance of r_i from the hull of the leaves' output ranges. Loops over the
-   blocks, without branches, that the compiler vectorises. */
-static void block_bounds(const Search *s, const float *x, const float *r, double *bound) {
+   where an immutable feature's value lies outside it) plus, in target mode, beta sum_i
+   v_i times the squared distance of r_i from the hull of the leaves' output ranges; with
+   the band, +inf where that range misses an output's band. Loops over the blocks that
+   the compiler vectorises. */
+static void block_bounds(const Search *s, const float *x, const float *r, const float *e_lower,
+                         const float *e_upper, double *bound) {
     const int m = s->m, n = s->n, B = s->B;
     for (int b = 0; b < B; b++) bound[b] = s->hull_closed[b];
     for (int j = 0; j < m; j++) {
@@ -594,6 +770,11 @@ static void block_bounds(const Search *s, const float *x, const float *r, double
     for (int i = 0; i < n; i++) {
         const double *low = s->hull_out_low + (size_t)i * B, *high = s->hull_out_high + (size_t)i * B;
         const double ri = r[i], weight = s->beta * s->v[i];
+        if (s->band) {   /* +inf where the hull's output range misses the band */
+            const double lo = ri + e_lower[i], hi = ri + e_upper[i];
+            for (int b = 0; b < B; b++) bound[b] += low[b] > hi || high[b] < lo ? INFINITY : 0.0;
+            continue;
+        }
         for (int b = 0; b < B; b++) {
             double gap = MAX(MAX(low[b] - ri, ri - high[b]), 0.0);
             bound[b] += weight * gap * gap;
@@ -601,21 +782,13 @@ static void block_bounds(const Search *s, const float *x, const float *r, double
     }
 }
 
-/* The bounds of block b's leaves (LEAF_BLOCK,): the distance to each box (from x to its
-   nearest point d0; +inf where an immutable feature lies outside the box), then the
-   larger of two bounds on the output term beyond it. The interval bound: each e_i^2's
-   minimum over the box. The axis bound: moving past d0 costs at least price_i per unit
-   of |V_i^1/2 e_i| removed (price_i the cheapest mutable feature's w_j / |V_i^1/2 C_ij|),
-   so J >= distance + min_t price_i t + beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a
-   Huber function of s_i, for each output i. */
-static void leaf_bounds(const Search *s, const float *x, const float *r, int b, double *bound) {
-    const int m = s->m, n = s->n;
-    v4d near[MAX_M][HALVES], total[HALVES], interval[HALVES], axis[HALVES];
+/* The weighted L1 distance from x to each box of block b (LEAF_BLOCK,) and each box's
+   point nearest x, d0 (+inf where an immutable feature lies outside the box; closed
+   leaves +inf). */
+static void box_distances(const Search *s, const float *x, int b, v4d near[][HALVES], v4d *total) {
+    const int m = s->m;
     const v4d *closed = (const v4d *)(s->closed + AT(b, 1, 0));
-    for (int h = 0; h < HALVES; h++) {
-        total[h] = closed[h];
-        interval[h] = axis[h] = splat(0.0);
-    }
+    for (int h = 0; h < HALVES; h++) total[h] = closed[h];
     for (int j = 0; j < m; j++) {
         const v4d *lo = (const v4d *)(s->box_low + AT(b, m, 0) + (size_t)j * LEAF_BLOCK);
         const v4d *hi = (const v4d *)(s->box_high + AT(b, m, 0) + (size_t)j * LEAF_BLOCK);
@@ -631,6 +804,23 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, int b, 
             }
         }
     }
+}
+
+/* The bounds of block b's leaves (LEAF_BLOCK,): the distance to each box (from x to its
+   nearest point d0), plus a bound on what moving past d0 must add. Target mode: the
+   larger of the interval bound (each e_i^2's minimum over the box) and the axis bound
+   (moving past d0 costs at least price_i per unit of |V_i^1/2 e_i| removed, price_i the
+   cheapest mutable feature's w_j / |V_i^1/2 C_ij|, so J >= distance + min_t price_i t +
+   beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a Huber function of s_i, for each output i).
+   The band: +inf where an output's range over the box misses its band, else the largest
+   over outputs of the band's shortfall at d0 times the cheapest mutable feature's
+   w_j / |C_ij|. */
+static void leaf_bounds(const Search *s, const float *x, const float *r, const float *e_lower, const float *e_upper,
+                        int b, double *bound) {
+    const int m = s->m, n = s->n;
+    v4d near[MAX_M][HALVES], total[HALVES], interval[HALVES], axis[HALVES];
+    box_distances(s, x, b, near, total);
+    for (int h = 0; h < HALVES; h++) interval[h] = axis[h] = splat(0.0);
     const double q = s->beta;
     for (int i = 0; i < n; i++) {
         const size_t row = AT(b, n, 0) + (size_t)i * LEAF_BLOCK;
@@ -645,6 +835,15 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, int b, 
                 e += term;
                 if (s->immutable[j]) fixed += term;
             }
+            if (s->band) {
+                const v4d lo = splat(e_lower[i]), hi = splat(e_upper[i]);
+                v4d misses = (v4d)((low[h] + fixed - ri > hi) | (high[h] + fixed - ri < lo));
+                v4d shortfall = vmax(vmax(lo - e, e - hi), splat(0.0));
+                const v4d *unit_price = (const v4d *)(s->band_price + row);
+                interval[h] += select((v4i)misses, splat(INFINITY), splat(0.0));
+                axis[h] = vmax(axis[h], select(shortfall > splat(0.0), shortfall * unit_price[h], splat(0.0)));
+                continue;
+            }
             v4d gap = vmax(vmax(low[h] + fixed - ri, ri - high[h] - fixed), splat(0.0));
             interval[h] += weight * gap * gap;
             v4d size = root_v * vabs(e), p = price[h];
@@ -653,7 +852,7 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, int b, 
         }
     }
     for (int h = 0; h < HALVES; h++) {
-        v4d out = total[h] + vmax(interval[h], axis[h]);
+        v4d out = total[h] + (s->band ? interval[h] + axis[h] : vmax(interval[h], axis[h]));
         memcpy(bound + 4 * h, &out, sizeof(out));
     }
 }
@@ -663,6 +862,7 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, int b, 
 static void search_state(const Search *s, int state, Scratch *w) {
     const int m = s->m, n = s->n, L = s->L, k = s->k, B = s->B;
     const float *x = s->x + (size_t)state * m, *r = s->r + (size_t)state * n;
+    const float *e_lower = s->e_lower + (size_t)state * n, *e_upper = s->e_upper + (size_t)state * n;
     float *best_x = s->x_cf + (size_t)state * k * m;
     int32_t *best_leaf = s->leaf_out + (size_t)state * k;
     float *best_j = s->objective + (size_t)state * k;
@@ -679,14 +879,14 @@ static void search_state(const Search *s, int state, Scratch *w) {
     double bound[LEAF_BLOCK];
     if (s->bounds_only) {   /* every leaf's bound, as a search would open every block */
         for (int b = 0; b < B; b++) {
-            leaf_bounds(s, x, r, b, bound);
+            leaf_bounds(s, x, r, e_lower, e_upper, b, bound);
             for (int t = 0; t < LEAF_BLOCK; t++) feasible |= bound[t] < INFINITY;
         }
         counts[0] = L;
         s->any_feasible[state] = (uint8_t)feasible;
         return;
     }
-    block_bounds(s, x, r, w->block_bound);
+    block_bounds(s, x, r, e_lower, e_upper, w->block_bound);
     for (int b = 0; b < B; b++)
         if (w->block_bound[b] < INFINITY) w->heap[size++] = (Entry){w->block_bound[b] * SLACK, L + b};
     for (int i = size / 2 - 1; i >= 0; i--) sift_down(w->heap, size, i);
@@ -696,7 +896,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
         if (top.leaf >= L) {   /* a block: its leaves' bounds, those below the k-th best J kept */
             const int b = top.leaf - L;
             heap_pop(w->heap, &size);
-            leaf_bounds(s, x, r, b, bound);
+            leaf_bounds(s, x, r, e_lower, e_upper, b, bound);
             for (int t = 0; t < LEAF_BLOCK && b * LEAF_BLOCK + t < L; t++) {
                 counts[0]++;
                 feasible |= bound[t] < INFINITY;
@@ -710,8 +910,15 @@ static void search_state(const Search *s, int state, Scratch *w) {
         const int leaf = top.leaf;
         double *start = w->start + (size_t)leaf * m;
         leaf_problem(s, leaf, x, r, &p);
+        if (s->band && w->tier[leaf] == 0) {   /* the band: its relaxation, then the LP */
+            counts[1]++;
+            w->tier[leaf]++;
+            w->heap[0].bound = MAX(top.bound, band_relaxation(s, &p, e_lower, e_upper) * SLACK);
+            sift_down(w->heap, size, 0);
+            continue;
+        }
         /* One output: the nearest-point bound is the leaf's optimum, solved in closed form. */
-        if (w->tier[leaf] < (n == 1 ? 1 : 2)) {
+        if (!s->band && w->tier[leaf] < (n == 1 ? 1 : 2)) {
             if (w->tier[leaf] == 0) {
                 for (int j = 0; j < m; j++) start[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
             } else {
@@ -725,24 +932,29 @@ static void search_state(const Search *s, int state, Scratch *w) {
         }
         heap_pop(w->heap, &size);
         double d[MAX_M];
-        if (n == 1) {
+        if (s->band) {
+            counts[3]++;
+            if (!band_lp(s, &p, e_lower, e_upper, d)) continue;   /* the box does not meet the band */
+        } else if (n == 1) {
+            counts[3]++;
             one_output_minimiser(s, &p, d);
         } else {
+            counts[3]++;
             memcpy(d, start, sizeof(double) * m);
             solve_leaf(s, &p, d);
         }
-        counts[3]++;
-        /* Round to float32 inside the box; features that barely moved stay at x. */
+        /* Round to float32 inside the box; in target mode features that barely moved stay
+           at x (the band's LP point is kept as it is: it meets the band). */
         float point[MAX_M];
         double moved[MAX_M];
         for (int j = 0; j < m; j++) {
-            float v = fabs(d[j]) <= s->change_tol[j] ? x[j] : (float)(x[j] + d[j]);
+            float v = !s->band && fabs(d[j]) <= s->change_tol[j] ? x[j] : (float)(x[j] + d[j]);
             float low = (float)(x[j] + p.dl[j]), high = (float)(x[j] + p.du[j]);
             v = v < low ? low : v > high ? high : v;
             point[j] = v;
             moved[j] = (double)v - x[j];
         }
-        double value = leaf_objective(s, p.coef, p.e0, moved);
+        double value = s->band ? weighted_distance(s, moved) : leaf_objective(s, p.coef, p.e0, moved);
         if (!(value < best_exact[k - 1])) continue;
         int q = k - 1;
         while (q > 0 && best_exact[q - 1] > value) {
@@ -793,25 +1005,26 @@ static void *run_share(void *arg) {
 }
 
 /* Returns 0 on success, 1 for sizes out of range, 2 when memory or threads ran out. */
-int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int threads, int bounds_only,
-                         const float *x, const float *r, const float *lower, const float *upper,
-                         const uint8_t *leaf_ok, const float *coef, const float *intercept,
-                         const float *w, const float *v, const float *change_tol, const uint8_t *immutable,
-                         float beta, float *x_cf, int32_t *leaf_out, float *objective, uint8_t *any_feasible,
-                         int32_t *counts) {
+int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int threads, int bounds_only, int band,
+                         int lp_max_pivots, const float *x, const float *r, const float *e_lower, const float *e_upper,
+                         const float *lower, const float *upper, const uint8_t *leaf_ok, const float *coef,
+                         const float *intercept, const float *w, const float *v, const float *change_tol,
+                         const uint8_t *immutable, float beta, float lp_tolerance, float lp_pivot_tolerance,
+                         float *x_cf, int32_t *leaf_out, float *objective, uint8_t *any_feasible, int32_t *counts) {
     if (m < 1 || m > MAX_M || n < 1 || n > MAX_N || k < 1 || k > 64 || L < 1 || S < 0) return 1;
     Search s = {.S = S, .m = m, .n = n, .L = L, .k = k, .max_steps = max_steps, .x = x, .r = r, .lower = lower,
                 .upper = upper, .leaf_ok = leaf_ok, .coef = coef, .intercept = intercept, .w = w, .v = v,
-                .change_tol = change_tol, .immutable = immutable, .beta = beta, .x_cf = x_cf,
-                .leaf_out = leaf_out, .objective = objective, .any_feasible = any_feasible, .counts = counts,
-                .bounds_only = bounds_only};
+                .change_tol = change_tol, .immutable = immutable, .beta = beta, .band = band,
+                .lp_max_pivots = lp_max_pivots, .e_lower = e_lower, .e_upper = e_upper, .lp_tolerance = lp_tolerance,
+                .lp_pivot_tolerance = lp_pivot_tolerance, .x_cf = x_cf, .leaf_out = leaf_out, .objective = objective,
+                .any_feasible = any_feasible, .counts = counts, .bounds_only = bounds_only};
     s.B = (L + LEAF_BLOCK - 1) / LEAF_BLOCK;
     const size_t slots = (size_t)s.B * LEAF_BLOCK;
     struct { double **table; size_t size; } tables[] = {
         {&s.hessian, (size_t)L * m * m}, {&s.inverse_curvature, (size_t)L * m}, {&s.descent_shrink, (size_t)L * m},
         {&s.box_low, slots * m}, {&s.box_high, slots * m}, {&s.block_coef, slots * n * m},
         {&s.block_intercept, slots * n}, {&s.out_low, slots * n}, {&s.out_high, slots * n},
-        {&s.axis_price, slots * n}, {&s.closed, slots}, {&s.hull_low, (size_t)s.B * m},
+        {&s.axis_price, slots * n}, {&s.band_price, slots * n}, {&s.closed, slots}, {&s.hull_low, (size_t)s.B * m},
         {&s.hull_high, (size_t)s.B * m}, {&s.hull_out_low, (size_t)s.B * n}, {&s.hull_out_high, (size_t)s.B * n},
         {&s.hull_closed, (size_t)s.B}};
     const int num_tables = sizeof(tables) / sizeof(tables[0]);
@@ -847,11 +1060,13 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
     return status;
 }
 
-/* The XLA FFI handler. Arguments: x (S, m), r (S, n), lower, upper (L, m) float32,
-   leaf_ok (L,) uint8, coef (L, n, m), intercept (L, n), w (m,), v (n,), change_tol (m,)
-   float32, immutable (m,) uint8, beta () float32, and int32 (4,) k, max_steps, threads,
-   bounds_only. Results: x_cf (S, k, m) float32, leaf (S, k) int32, J (S, k) float32,
-   any_feasible (S,) uint8, counts (S, 3) int32. */
+/* The XLA FFI handler. Arguments: x (S, m), r (S, n), e_lower, e_upper (S, n) (the band's
+   error bounds; read with the band only), lower, upper (L, m) float32, leaf_ok (L,) uint8,
+   coef (L, n, m), intercept (L, n), w (m,), v (n,), change_tol (m,) float32, immutable
+   (m,) uint8, float32 (3,) beta, the LP's tolerance and pivot tolerance, and int32 (6,) k,
+   max_steps, threads, bounds_only, band, the LP's most pivots. Results: x_cf (S, k, m)
+   float32, leaf (S, k) int32, J (S, k) float32, any_feasible (S,) uint8, counts (S, 4)
+   int32. */
 static void *buffer_data(void *const *list, int i) { return ((const XLA_FFI_Buffer *)list[i])->data; }
 static int64_t buffer_dim(void *const *list, int i, int axis) { return ((const XLA_FFI_Buffer *)list[i])->dims[axis]; }
 
@@ -866,18 +1081,20 @@ XLA_FFI_Error *lmtcfe_target_search_ffi(XLA_FFI_CallFrame *frame) {
         return NULL;
     }
     void *const *in = frame->args.args, *const *out = frame->rets.rets;
-    if (frame->args.size != 13 || frame->rets.size != 5) {
-        XLA_FFI_Error_Create_Args error = {sizeof(error), NULL, "lmtcfe_target_search: expected 13 arguments and 5 results",
+    if (frame->args.size != 15 || frame->rets.size != 5) {
+        XLA_FFI_Error_Create_Args error = {sizeof(error), NULL, "lmtcfe_target_search: expected 15 arguments and 5 results",
                                            XLA_FFI_Error_Code_INVALID_ARGUMENT};
         return api->XLA_FFI_Error_Create(&error);
     }
-    const int32_t *param = buffer_data(in, 12);
+    const float *real = buffer_data(in, 13);
+    const int32_t *param = buffer_data(in, 14);
     int status = lmtcfe_target_search(
-        (int)buffer_dim(in, 0, 0), (int)buffer_dim(in, 0, 1), (int)buffer_dim(in, 1, 1), (int)buffer_dim(in, 5, 0),
-        param[0], param[1], param[2], param[3], buffer_data(in, 0), buffer_data(in, 1), buffer_data(in, 2),
-        buffer_data(in, 3), buffer_data(in, 4), buffer_data(in, 5), buffer_data(in, 6), buffer_data(in, 7),
-        buffer_data(in, 8), buffer_data(in, 9), buffer_data(in, 10), *(const float *)buffer_data(in, 11),
-        buffer_data(out, 0), buffer_data(out, 1), buffer_data(out, 2), buffer_data(out, 3), buffer_data(out, 4));
+        (int)buffer_dim(in, 0, 0), (int)buffer_dim(in, 0, 1), (int)buffer_dim(in, 1, 1), (int)buffer_dim(in, 7, 0),
+        param[0], param[1], param[2], param[3], param[4], param[5], buffer_data(in, 0), buffer_data(in, 1),
+        buffer_data(in, 2), buffer_data(in, 3), buffer_data(in, 4), buffer_data(in, 5), buffer_data(in, 6),
+        buffer_data(in, 7), buffer_data(in, 8), buffer_data(in, 9), buffer_data(in, 10), buffer_data(in, 11),
+        buffer_data(in, 12), real[0], real[1], real[2], buffer_data(out, 0), buffer_data(out, 1), buffer_data(out, 2),
+        buffer_data(out, 3), buffer_data(out, 4));
     if (!status) return NULL;
     XLA_FFI_Error_Create_Args error = {
         sizeof(error), NULL,
