@@ -567,31 +567,35 @@ static double knapsack_cost(const Search *s, const double *c, double g0, double 
 }
 
 /* The band's relaxation in a leaf, a lower bound on its LP (as the pure-JAX search's
-   _leaf_optima): the distance to the box plus the larger of every output's band alone
-   and, with several outputs, of the missed bands summed into one, weighted by how far
-   each is missed at d0 (u . e >= sum_i u_i times the edge it must reach). */
-static double band_relaxation(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper) {
+   _leaf_optima): the distance to the box plus the larger of the missed bands summed into
+   one, weighted by how far each is missed at d0 (u . e >= sum_i u_i times the edge it
+   must reach; with several outputs), and every output's band alone. Returns as soon as
+   the bound reaches ``enough`` (the leaf cannot beat the k-th best D). */
+static double band_relaxation(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper,
+                              double enough) {
     const int m = s->m, n = s->n;
-    double d0[MAX_M], c[MAX_M], combined[MAX_M] = {0}, distance = 0, best = 0, g_combined = 0, edge = 0;
+    double d0[MAX_M], g[MAX_N], combined[MAX_M] = {0}, distance = 0, g_combined = 0, edge = 0;
     for (int j = 0; j < m; j++) {
         d0[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
         distance += s->w[j] * fabs(d0[j]);
     }
     for (int i = 0; i < n; i++) {
         const double lo = e_lower[i], hi = e_upper[i];
-        double g = p->e0[i];
-        for (int j = 0; j < m; j++) {
-            c[j] = p->coef[i * m + j];
-            g += c[j] * d0[j];
-        }
-        best = MAX(best, knapsack_cost(s, c, g, lo, hi, d0, p->dl, p->du));
-        double u = lo > hi ? 0.0 : g < lo ? s->v[i] * (lo - g) : g > hi ? -s->v[i] * (g - hi) : 0.0;
+        g[i] = p->e0[i];
+        for (int j = 0; j < m; j++) g[i] += p->coef[i * m + j] * d0[j];
+        double u = lo > hi ? 0.0 : g[i] < lo ? s->v[i] * (lo - g[i]) : g[i] > hi ? -s->v[i] * (g[i] - hi) : 0.0;
         edge += u > 0 ? u * lo : u < 0 ? u * hi : 0.0;
-        g_combined += u * g;
-        for (int j = 0; j < m; j++) combined[j] += u * c[j];
+        g_combined += u * g[i];
+        for (int j = 0; j < m; j++) combined[j] += u * p->coef[i * m + j];
     }
-    if (n > 1) best = MAX(best, knapsack_cost(s, combined, g_combined, edge, INFINITY, d0, p->dl, p->du));
-    return distance + best;
+    double bound = distance;
+    if (n > 1) bound += knapsack_cost(s, combined, g_combined, edge, INFINITY, d0, p->dl, p->du);
+    for (int i = 0; i < n && bound < enough; i++) {
+        double c[MAX_M];
+        for (int j = 0; j < m; j++) c[j] = p->coef[i * m + j];
+        bound = MAX(bound, distance + knapsack_cost(s, c, g[i], e_lower[i], e_upper[i], d0, p->dl, p->du));
+    }
+    return bound;
 }
 
 /* The band's LP in a leaf: the nearest d (weighted L1) of the box with e_lower <= e0 +
@@ -913,7 +917,8 @@ static void search_state(const Search *s, int state, Scratch *w) {
         if (s->band && w->tier[leaf] == 0) {   /* the band: its relaxation, then the LP */
             counts[1]++;
             w->tier[leaf]++;
-            w->heap[0].bound = MAX(top.bound, band_relaxation(s, &p, e_lower, e_upper) * SLACK);
+            const double enough = best_exact[k - 1] / SLACK;
+            w->heap[0].bound = MAX(top.bound, band_relaxation(s, &p, e_lower, e_upper, enough) * SLACK);
             sift_down(w->heap, size, 0);
             continue;
         }
