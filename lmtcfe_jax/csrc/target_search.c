@@ -409,17 +409,17 @@ static int sort_by_price(double *price, double *room, int m) {
     return m;
 }
 
-/* min over dl <= d <= du of sum_j w_j |d_j| + q (e_u + c_u . d)^2, exactly (q > 0). From d0,
+/* min over dl <= d <= du of sum_j w_j |d_j| + q (e_u + c_u . d)^2, exactly (q > 0), given
+   the residual e_u + c_u . d0 at d0. From d0,
    the box point nearest 0 (every move beyond it costs w_j per unit), the coordinates fill
    the residual in order of price w_j / |c_j|, each until its price meets the marginal gain
    2 q |residual left| (as lmtcfe_jax.problem._one_output_minimum). */
-static double one_output_minimum(int m, const float *w, double e_u, const double *c_u, const double *dl,
+static double one_output_minimum(int m, const float *w, double residual, const double *c_u, const double *dl,
                                  const double *du, double q) {
     double d0[MAX_M], price[MAX_M], room[MAX_M];
-    double residual = e_u, cost = 0;
+    double cost = 0;
     for (int j = 0; j < m; j++) {
         d0[j] = MIN(MAX(0.0, dl[j]), du[j]);
-        residual += c_u[j] * d0[j];
         cost += w[j] * fabs(d0[j]);
     }
     const double size = fabs(residual);
@@ -441,7 +441,8 @@ static double one_output_minimum(int m, const float *w, double e_u, const double
     return cost + q * left * left;
 }
 
-static void leaf_problem(const Search *s, int leaf, const float *x, const float *r, LeafProblem *p) {
+/* A leaf's problem for one state, but e0: the box and the leaf's tables. */
+static void leaf_box(const Search *s, int leaf, const float *x, LeafProblem *p) {
     const int m = s->m, n = s->n;
     p->coef = s->coef + (size_t)leaf * n * m;
     p->hessian = s->hessian + (size_t)leaf * m * m;
@@ -452,6 +453,11 @@ static void leaf_problem(const Search *s, int leaf, const float *x, const float 
         p->dl[j] = s->immutable[j] ? 0.0 : (double)lo[j] - x[j];
         p->du[j] = s->immutable[j] ? 0.0 : (double)hi[j] - x[j];
     }
+}
+
+static void leaf_problem(const Search *s, int leaf, const float *x, const float *r, LeafProblem *p) {
+    const int m = s->m, n = s->n;
+    leaf_box(s, leaf, x, p);
     for (int i = 0; i < n; i++) {
         double e = (double)s->intercept[(size_t)leaf * n + i] - r[i];
         for (int j = 0; j < m; j++) e += (double)p->coef[i * m + j] * x[j];
@@ -459,26 +465,34 @@ static void leaf_problem(const Search *s, int leaf, const float *x, const float 
     }
 }
 
-/* The one-output bound along the unit u = V^1/2 e(d) / |V^1/2 e(d)|: for any u,
-   sum_i v_i e_i^2 >= (u . V^1/2 e)^2, so J >= the one-output minimum in that direction.
-   Exact at the optimum when d is the optimum. */
-static double bound_along(const Search *s, const LeafProblem *p, const double *d) {
+/* The one-output bound along the unit u = V^1/2 e(d) / |V^1/2 e(d)| (e_dir = e(d)): for
+   any u, sum_i v_i e_i^2 >= (u . V^1/2 e)^2, so J >= the one-output minimum in that
+   direction, from d0 (e_near = e(d0)). Exact at the optimum when d is the optimum. */
+static double bound_along(const Search *s, const LeafProblem *p, const double *e_dir, const double *e_near) {
     const int m = s->m, n = s->n;
-    double u[MAX_N], c_u[MAX_M], norm = 0, e_u = 0;
+    double u[MAX_N], c_u[MAX_M], norm = 0, residual = 0;
     for (int i = 0; i < n; i++) {
-        double e = p->e0[i];
-        for (int j = 0; j < m; j++) e += p->coef[i * m + j] * d[j];
-        u[i] = s->root_v[i] * e;
+        u[i] = s->root_v[i] * e_dir[i];
         norm += u[i] * u[i];
     }
     norm = sqrt(norm) + 1e-300;
     for (int j = 0; j < m; j++) c_u[j] = 0;
     for (int i = 0; i < n; i++) {
         double ui = u[i] / norm * s->root_v[i];   /* u_i V_i^1/2 */
-        e_u += ui * p->e0[i];
+        residual += ui * e_near[i];
         for (int j = 0; j < m; j++) c_u[j] += ui * p->coef[i * m + j];
     }
-    return one_output_minimum(m, s->w, e_u, c_u, p->dl, p->du, s->beta);
+    return one_output_minimum(m, s->w, residual, c_u, p->dl, p->du, s->beta);
+}
+
+/* e = e0 + C d (n,). */
+static void errors_at(const Search *s, const LeafProblem *p, const double *d, double *e) {
+    const int m = s->m, n = s->n;
+    for (int i = 0; i < n; i++) {
+        double t = p->e0[i];
+        for (int j = 0; j < m; j++) t += p->coef[i * m + j] * d[j];
+        e[i] = t;
+    }
 }
 
 /* Sweeps of exact coordinate descent on the leaf problem from d (in place): a point near
@@ -743,6 +757,7 @@ typedef struct {
     uint8_t *tier;    /* (L,) how far each leaf's bound has been refined */
     double *start;    /* (L, m) coordinate-descent points of refined leaves */
     double *block_bound;   /* (B,) */
+    double *e_near;        /* (n, B * LEAF_BLOCK) e(d0) of the opened blocks' leaves */
 } Scratch;
 
 /* Bounds are tightened lazily, only for the entry that is lowest: a block's bound, then
@@ -820,7 +835,7 @@ static void box_distances(const Search *s, const float *x, int b, v4d near[][HAL
    over outputs of the band's shortfall at d0 times the cheapest mutable feature's
    w_j / |C_ij|. */
 static void leaf_bounds(const Search *s, const float *x, const float *r, const float *e_lower, const float *e_upper,
-                        int b, double *bound) {
+                        int b, double *bound, double *e_near) {
     const int m = s->m, n = s->n;
     v4d near[MAX_M][HALVES], total[HALVES], interval[HALVES], axis[HALVES];
     box_distances(s, x, b, near, total);
@@ -839,6 +854,7 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, const f
                 e += term;
                 if (s->immutable[j]) fixed += term;
             }
+            if (e_near) memcpy(e_near + (size_t)i * s->B * LEAF_BLOCK + AT(b, 1, 4 * h), &e, sizeof(e));
             if (s->band) {
                 const v4d lo = splat(e_lower[i]), hi = splat(e_upper[i]);
                 v4d misses = (v4d)((low[h] + fixed - ri > hi) | (high[h] + fixed - ri < lo));
@@ -883,7 +899,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
     double bound[LEAF_BLOCK];
     if (s->bounds_only) {   /* every leaf's bound, as a search would open every block */
         for (int b = 0; b < B; b++) {
-            leaf_bounds(s, x, r, e_lower, e_upper, b, bound);
+            leaf_bounds(s, x, r, e_lower, e_upper, b, bound, NULL);
             for (int t = 0; t < LEAF_BLOCK; t++) feasible |= bound[t] < INFINITY;
         }
         counts[0] = L;
@@ -900,7 +916,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
         if (top.leaf >= L) {   /* a block: its leaves' bounds, those below the k-th best J kept */
             const int b = top.leaf - L;
             heap_pop(w->heap, &size);
-            leaf_bounds(s, x, r, e_lower, e_upper, b, bound);
+            leaf_bounds(s, x, r, e_lower, e_upper, b, bound, w->e_near);
             for (int t = 0; t < LEAF_BLOCK && b * LEAF_BLOCK + t < L; t++) {
                 counts[0]++;
                 feasible |= bound[t] < INFINITY;
@@ -913,6 +929,17 @@ static void search_state(const Search *s, int state, Scratch *w) {
         }
         const int leaf = top.leaf;
         double *start = w->start + (size_t)leaf * m;
+        if (!s->band && w->tier[leaf] == 0) {   /* the one-output bound at d0, from e(d0) kept when bounded */
+            leaf_box(s, leaf, x, &p);
+            double e_near[MAX_N];
+            for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
+            for (int j = 0; j < m; j++) start[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
+            counts[1]++;
+            w->tier[leaf]++;
+            w->heap[0].bound = MAX(top.bound, bound_along(s, &p, e_near, e_near) * SLACK);   /* it stays, maybe lower */
+            sift_down(w->heap, size, 0);
+            continue;
+        }
         leaf_problem(s, leaf, x, r, &p);
         if (s->band && w->tier[leaf] == 0) {   /* the band: its relaxation, then the LP */
             counts[1]++;
@@ -923,15 +950,15 @@ static void search_state(const Search *s, int state, Scratch *w) {
             continue;
         }
         /* One output: the nearest-point bound is the leaf's optimum, solved in closed form. */
-        if (!s->band && w->tier[leaf] < (n == 1 ? 1 : 2)) {
-            if (w->tier[leaf] == 0) {
-                for (int j = 0; j < m; j++) start[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
-            } else {
-                coordinate_descent(s, &p, start, REFINE_SWEEPS);
-            }
-            counts[1 + w->tier[leaf]]++;
+        if (!s->band && n > 1 && w->tier[leaf] == 1) {   /* the bound again after coordinate descent */
+            double d0[MAX_M], e_dir[MAX_N], e_near[MAX_N];
+            coordinate_descent(s, &p, start, REFINE_SWEEPS);
+            for (int j = 0; j < m; j++) d0[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
+            errors_at(s, &p, start, e_dir);
+            errors_at(s, &p, d0, e_near);
+            counts[2]++;
             w->tier[leaf]++;
-            w->heap[0].bound = MAX(top.bound, bound_along(s, &p, start) * SLACK);   /* it stays, maybe lower */
+            w->heap[0].bound = MAX(top.bound, bound_along(s, &p, e_dir, e_near) * SLACK);
             sift_down(w->heap, size, 0);
             continue;
         }
@@ -991,8 +1018,8 @@ static void *run_share(void *arg) {
     Share *share = (Share *)arg;
     const Search *s = share->search;
     Scratch w = {malloc(sizeof(Entry) * (size_t)(s->B + s->L)), malloc(s->L), malloc(sizeof(double) * (size_t)s->L * s->m),
-                 malloc(sizeof(double) * s->B)};
-    if (!w.heap || !w.tier || !w.start || !w.block_bound) {
+                 malloc(sizeof(double) * s->B), malloc(sizeof(double) * (size_t)s->n * s->B * LEAF_BLOCK)};
+    if (!w.heap || !w.tier || !w.start || !w.block_bound || !w.e_near) {
         share->failed = 1;
     } else {
         for (;;) {
@@ -1006,6 +1033,7 @@ static void *run_share(void *arg) {
     free(w.tier);
     free(w.start);
     free(w.block_bound);
+    free(w.e_near);
     return NULL;
 }
 
