@@ -15,6 +15,10 @@
    lmtcfe_jax.solve.active_set, from the box point nearest x); the point returned is
    rounded to float32 inside the box, and its J evaluated there in float64.
 
+   With the hard band (band = 1), J is the weighted L1 distance alone, subject to
+   e_lower <= e <= e_upper per state: the same search, with the band's bounds (below) and
+   its LP per leaf (the bounded dual simplex of lmtcfe_jax.minimal_change.solve_band_lps).
+
    States are dealt to threads a few at a time; a state's result depends on
    nothing but its own inputs. Built by setup.py as lmtcfe_jax._native and called from the
    compiled program as an XLA FFI custom call (lmtcfe_target_search_ffi, registered by
