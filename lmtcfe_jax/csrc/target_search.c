@@ -132,7 +132,7 @@ typedef struct {
     const float *coef;        /* (n, m) */
     const double *hessian;    /* (m, m) */
     const double *inverse_curvature, *descent_shrink;  /* (m,) */
-    double dl[MAX_M], du[MAX_M], e0[MAX_N];
+    double dl[MAX_M], du[MAX_M], d0[MAX_M], e0[MAX_N];   /* d0: the box point nearest x */
 } LeafProblem;
 
 static double weighted_distance(const Search *s, const double *d) {
@@ -419,13 +419,10 @@ static int sort_by_price(double *price, double *room, int m) {
    the residual in order of price w_j / |c_j|, each until its price meets the marginal gain
    2 q |residual left| (as lmtcfe_jax.problem._one_output_minimum). */
 static double one_output_minimum(int m, const float *w, double residual, const double *c_u, const double *dl,
-                                 const double *du, double q) {
-    double d0[MAX_M], price[MAX_M], room[MAX_M];
+                                 const double *du, const double *d0, double q) {
+    double price[MAX_M], room[MAX_M];
     double cost = 0;
-    for (int j = 0; j < m; j++) {
-        d0[j] = MIN(MAX(0.0, dl[j]), du[j]);
-        cost += w[j] * fabs(d0[j]);
-    }
+    for (int j = 0; j < m; j++) cost += w[j] * fabs(d0[j]);
     const double size = fabs(residual);
     for (int j = 0; j < m; j++) {
         double towards = (residual > 0 ? -1 : 1) * (c_u[j] > 0 ? 1 : -1);
@@ -456,6 +453,7 @@ static void leaf_box(const Search *s, int leaf, const float *x, LeafProblem *p) 
     for (int j = 0; j < m; j++) {
         p->dl[j] = s->immutable[j] ? 0.0 : (double)lo[j] - x[j];
         p->du[j] = s->immutable[j] ? 0.0 : (double)hi[j] - x[j];
+        p->d0[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
     }
 }
 
@@ -486,7 +484,7 @@ static double bound_along(const Search *s, const LeafProblem *p, const double *e
         residual += ui * e_near[i];
         for (int j = 0; j < m; j++) c_u[j] += ui * p->coef[i * m + j];
     }
-    return one_output_minimum(m, s->w, residual, c_u, p->dl, p->du, s->beta);
+    return one_output_minimum(m, s->w, residual, c_u, p->dl, p->du, p->d0, s->beta);
 }
 
 /* e = e0 + C d (n,). */
@@ -532,7 +530,7 @@ static void one_output_minimiser(const Search *s, const LeafProblem *p, double *
     int order[MAX_M];
     double residual = s->root_v[0] * p->e0[0];
     for (int j = 0; j < m; j++) {
-        d[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
+        d[j] = p->d0[j];
         residual += s->root_v[0] * p->coef[j] * d[j];
     }
     const double size = fabs(residual);
@@ -592,11 +590,8 @@ static double knapsack_cost(const Search *s, const double *c, double g0, double 
 static double band_relaxation(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper,
                               double enough) {
     const int m = s->m, n = s->n;
-    double d0[MAX_M], g[MAX_N], combined[MAX_M] = {0}, distance = 0, g_combined = 0, edge = 0;
-    for (int j = 0; j < m; j++) {
-        d0[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
-        distance += s->w[j] * fabs(d0[j]);
-    }
+    const double *d0 = p->d0;
+    double g[MAX_N], combined[MAX_M] = {0}, distance = weighted_distance(s, d0), g_combined = 0, edge = 0;
     for (int i = 0; i < n; i++) {
         const double lo = e_lower[i], hi = e_upper[i];
         g[i] = p->e0[i];
@@ -628,12 +623,12 @@ static double band_relaxation(const Search *s, const LeafProblem *p, const float
 
 static int band_lp(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper, double *d) {
     const int m = s->m, n = s->n, N = 2 * m + n;
-    double d0[MAX_M], low[MAX_COLUMNS], high[MAX_COLUMNS], scale[MAX_COLUMNS], reduced[MAX_COLUMNS];
+    const double *d0 = p->d0;
+    double low[MAX_COLUMNS], high[MAX_COLUMNS], scale[MAX_COLUMNS], reduced[MAX_COLUMNS];
     double tableau[MAX_N][MAX_COLUMNS], value[MAX_N], row_low[MAX_N], row_high[MAX_N], row_scale[MAX_N];
     uint8_t movable[MAX_COLUMNS], basic[MAX_COLUMNS], at_upper[MAX_COLUMNS];
     int basis[MAX_N];
     for (int j = 0; j < m; j++) {
-        d0[j] = MIN(MAX(0.0, p->dl[j]), p->du[j]);
         low[j] = low[m + j] = 0;
         high[j] = p->du[j] - d0[j];
         high[m + j] = d0[j] - p->dl[j];
@@ -937,7 +932,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
             leaf_box(s, leaf, x, &p);
             double e_near[MAX_N];
             for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
-            for (int j = 0; j < m; j++) start[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
+            memcpy(start, p.d0, sizeof(double) * m);
             counts[1]++;
             w->tier[leaf]++;
             w->heap[0].bound = MAX(top.bound, bound_along(s, &p, e_near, e_near) * SLACK);   /* it stays, maybe lower */
@@ -955,11 +950,10 @@ static void search_state(const Search *s, int state, Scratch *w) {
         }
         /* One output: the nearest-point bound is the leaf's optimum, solved in closed form. */
         if (!s->band && n > 1 && w->tier[leaf] == 1) {   /* the bound again after coordinate descent */
-            double d0[MAX_M], e_dir[MAX_N], e_near[MAX_N];
+            double e_dir[MAX_N], e_near[MAX_N];
             coordinate_descent(s, &p, start, REFINE_SWEEPS);
-            for (int j = 0; j < m; j++) d0[j] = MIN(MAX(0.0, p.dl[j]), p.du[j]);
             errors_at(s, &p, start, e_dir);
-            errors_at(s, &p, d0, e_near);
+            errors_at(s, &p, p.d0, e_near);
             counts[2]++;
             w->tier[leaf]++;
             w->heap[0].bound = MAX(top.bound, bound_along(s, &p, e_dir, e_near) * SLACK);
