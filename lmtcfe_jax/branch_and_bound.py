@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from lmtcfe_jax.batching import clear_of_epilogue, map_selected_chunks, vmap_clear_of_epilogue
 from lmtcfe_jax.compilation import sum_in_order
-from lmtcfe_jax.minimal_change import (change_margin, change_requirement, distance_lower_bounds, knapsack_costs,
+from lmtcfe_jax.minimal_change import (change_intervals, change_margin, distance_lower_bounds, knapsack_costs,
                                        solve_band, solve_band_lp, solve_band_lps, solve_change)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.ordering import box_distance, tree_order_key
@@ -325,10 +325,7 @@ def requirement_lower_bounds(x, r, lower, upper, coef, intercept, feasible, cons
         return requirement_optima_bounds(x, r, *offsets, coef, intercept, feasible, cons, wts, options)
     out_lower, out_upper = cons.output_lower - r, cons.output_upper - r            # (S, n)
     if options.mode == "change":
-        lo, hi, asked = change_requirement(cons.change_up, cons.change_down)
-        lo, hi = jnp.where(asked, lo, jnp.inf), jnp.where(asked, hi, -jnp.inf)
-        both = jnp.concatenate([out_lower, out_lower], axis=1), jnp.concatenate([out_upper, out_upper], axis=1)
-        lo, hi = jnp.maximum(lo, both[0]), jnp.minimum(hi, both[1])                # (S, 2n)
+        lo, hi = change_intervals(cons.change_up, cons.change_down, out_lower, out_upper)   # (S, 2n)
     else:
         lo, hi = jnp.maximum(out_lower, -cons.band), jnp.minimum(out_upper, cons.band)
     if coef.ndim == 3:

@@ -262,7 +262,7 @@ def _pipeline(tree, states, target, cons, feature_scale, output_scale, quadratic
     j_self = _objective_at_state(tree, x, r, state_leaf, wts, quadratic, options.contrast)
     if native.applies(options, tree):
         x_cf, leaf, obj, any_feasible, _ = native.target_search(tree, x, r, cons, wts, options.num_explanations,
-                                                                band=options.target_band)
+                                                                requirement=native.requirement_of(options))
     else:
         search = functools.partial(branch_and_bound, tree, cons=cons, wts=wts,
                                    curvature=leaf_curvature(tree.coef, wts.output), options=options)

@@ -147,6 +147,16 @@ def change_requirement(change_up, change_down):
     return lo, hi, asked
 
 
+def change_intervals(change_up, change_down, e_lower, e_upper):
+    """The change requirement within the output bounds as error bounds e_lower, e_upper
+    (S, n): the (S, 2n) intervals [lo, hi] of e (up, then down), empty (lo = +inf, hi =
+    -inf) where a change is not asked."""
+    lo, hi, asked = change_requirement(change_up, change_down)
+    lo, hi = jnp.where(asked, lo, jnp.inf), jnp.where(asked, hi, -jnp.inf)
+    both = lambda a: jnp.concatenate([a, a], axis=-1)
+    return jnp.maximum(lo, both(e_lower)), jnp.minimum(hi, both(e_upper))
+
+
 def solve_change(p: LeafProblem, wts: Weights, change_up, change_down, sparse: bool):
     """Minimal-change contrast in one leaf (unbatched): the nearest x' of the leaf box whose
     output error e meets one of the asked (output, direction) changes, within the output

@@ -1,14 +1,15 @@
-"""The native CPU kernel of target mode's search (``lmtcfe_jax/csrc/target_search.c``,
-built by ``pip install`` as ``lmtcfe_jax._native``), called from the compiled program as
-an XLA FFI custom call (:func:`jax.ffi.ffi_call`: the kernel reads and writes XLA's own
-buffers, no Python on the way).
+"""The native CPU kernel of the search (``lmtcfe_jax/csrc/target_search.c``, built by
+``pip install`` as ``lmtcfe_jax._native``), called from the compiled program as an XLA
+FFI custom call (:func:`jax.ffi.ffi_call`: the kernel reads and writes XLA's own buffers,
+no Python on the way).
 
-It answers the same problem as :func:`lmtcfe_jax.branch_and_bound.branch_and_bound` for
-target mode, every leaf a candidate, without L0 or a feasibility projection: the paper's
-objective (no output bounds) or the hard band (within any output bounds). Per state,
-bounds on blocks of leaves, then on their leaves, tightened lazily and lowest first, then
-exact leaf solves (float64: an active-set method, the band's dual simplex) until no bound
-is below the k-th best J. It runs where the program runs on the CPU, unless ``SolverOptions(native=False)``;
+It answers the same problem as :func:`lmtcfe_jax.branch_and_bound.branch_and_bound`,
+every leaf a candidate, without L0 or a feasibility projection: target mode with the
+paper's objective (no output bounds) or the hard band, and minimal-change contrast
+(within any output bounds). Per state, bounds on blocks of leaves, then on their leaves,
+tightened lazily and lowest first, then exact leaf solves (float64: an active-set method,
+the band's dual simplex, minimal change's knapsacks) until no bound is below the k-th
+best J. It runs where the program runs on the CPU, unless ``SolverOptions(native=False)``;
 where the kernel was not built (no C compiler at install) explain() runs the pure-JAX
 search, which stays the reference of the tests.
 """
@@ -22,7 +23,8 @@ import os
 import jax
 import jax.numpy as jnp
 
-from lmtcfe_jax.minimal_change import BAND_LP_PIVOT_TOLERANCE, BAND_LP_PIVOTS_PER_VARIABLE, BAND_LP_TOLERANCE
+from lmtcfe_jax.minimal_change import (BAND_LP_PIVOT_TOLERANCE, BAND_LP_PIVOTS_PER_VARIABLE, BAND_LP_TOLERANCE,
+                                       change_intervals)
 from lmtcfe_jax.options import ExplainOptions
 from lmtcfe_jax.problem import Constraints, Weights, input_boxes
 from lmtcfe_jax.tree import FlatTree
@@ -71,21 +73,31 @@ def available() -> bool:
 # The kernel's limits (lmtcfe_jax/csrc/target_search.c: MAX_M, MAX_N, the k best it keeps).
 MAX_FEATURES = MAX_OUTPUTS = 32
 MAX_EXPLANATIONS = 64
+# Its requirements (the C enum): the paper's objective, the hard band, minimal change.
+NONE, BAND, CHANGE = 0, 1, 2
 
 
 def applies(options: ExplainOptions, tree: FlatTree) -> bool:
     """Whether explain() runs its search in the native kernel with these options."""
     return (available() and options.solver.native and jax.default_backend() == "cpu"
-            and options.mode == "target" and not options.sparse
-            and (options.target_band or not options.output_bounded) and options.feasibility is None
+            and not options.sparse and options.feasibility is None
+            and (options.mode == "change" or options.mode == "target" and (options.target_band or not options.output_bounded))
             and options.num_candidates == tree.num_leaves and options.num_explanations <= MAX_EXPLANATIONS
             and tree.num_features <= MAX_FEATURES and tree.num_outputs <= MAX_OUTPUTS)
 
 
+def requirement_of(options: ExplainOptions) -> int:
+    """The kernel's requirement for these options: :data:`NONE`, :data:`BAND` or :data:`CHANGE`."""
+    return CHANGE if options.mode == "change" else BAND if options.target_band else NONE
+
+
 def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_explanations: int, *,
-                  band: bool = False, bounds_only: bool = False):
-    """The exact target-mode search of S states x (S, m) with targets r (S, n), with the
-    hard band (``cons.band`` within the output bounds) where ``band``: x_cf
+                  requirement: int = NONE, bounds_only: bool = False):
+    """The exact search of S states x (S, m) with references r (S, n) (the targets, or
+    in change mode the reference outputs): with the paper's objective (``requirement``
+    :data:`NONE`), the hard band (:data:`BAND`: ``cons.band`` within the output bounds) or
+    minimal change (:data:`CHANGE`: ``cons.change_up``, ``cons.change_down`` within the
+    output bounds), J the distance alone with a requirement: x_cf
     (S, k, m), leaf (S, k) int32, J (S, k) float32 (+inf and leaf -1 in slots without an
     explanation), whether any leaf's box is feasible (S,) bool, and per state (S, 4) int32
     the leaves bounded (those in the blocks of leaves opened), the leaves whose bound was
@@ -98,10 +110,13 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
     lower, upper = input_boxes(tree, cons)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     threads = max(1, cores // jax.local_device_count())
-    # The band as bounds on each state's output error (unread without it).
-    e_lower = jnp.maximum(cons.output_lower - r, -cons.band) if band else jnp.zeros_like(r)
-    e_upper = jnp.minimum(cons.output_upper - r, cons.band) if band else jnp.zeros_like(r)
-    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, int(bounds_only), int(band),
+    # The requirement as bounds on each state's output error (unread without one).
+    e_lower, e_upper = cons.output_lower - r, cons.output_upper - r
+    if requirement == BAND:
+        e_lower, e_upper = jnp.maximum(e_lower, -cons.band), jnp.minimum(e_upper, cons.band)
+    elif requirement == CHANGE:
+        e_lower, e_upper = change_intervals(cons.change_up, cons.change_down, e_lower, e_upper)
+    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, int(bounds_only), requirement,
                         BAND_LP_PIVOTS_PER_VARIABLE * (n + m)], jnp.int32)
     reals = jnp.stack([jnp.asarray(wts.quadratic, jnp.float32), jnp.float32(BAND_LP_TOLERANCE),
                        jnp.float32(BAND_LP_PIVOT_TOLERANCE)])

@@ -103,8 +103,11 @@ CASES = [  # (seed, m, n, leaves, sparsity, immutable)
 ]
 
 
+@pytest.mark.parametrize("native", [True, False], ids=["native", "pure-jax"])
 @pytest.mark.parametrize("case", CASES)
-def test_change_mode_equals_the_milp_over_every_leaf(case):
+def test_change_mode_equals_the_milp_over_every_leaf(case, native):
+    """Without L0 the CPU's default runs minimal change in the native kernel; both
+    searches (and with L0 the pure-JAX one) equal the MILP reference."""
     seed, m, n, leaves, lam, imm = case
     tree = _tree(m, n, leaves, seed)
     rng = np.random.default_rng(seed)
@@ -113,7 +116,8 @@ def test_change_mode_equals_the_milp_over_every_leaf(case):
     y = np.asarray(tree.predict(states))
     delta = 0.3 * np.asarray(tree.output_scale)
     immutable = np.zeros(m, bool) if imm is None else np.isin(np.arange(m), imm)
-    result = explain(tree, states, mode="change", min_change=delta, sparsity=lam, immutable=imm)
+    result = explain(tree, states, mode="change", min_change=delta, sparsity=lam, immutable=imm,
+                     solver=SolverOptions(native=native))
     w = 1.0 / np.asarray(tree.feature_scale, np.float64)
     for b in range(len(states)):
         x = states[b].astype(np.float64)
@@ -323,9 +327,9 @@ def test_nearest_leaves_first_equal_every_leaf(monkeypatch):
     change_tree, band_tree = _tree(6, 3, 60, 12), _tree(6, 1, 60, 13)
     runs = {
         "change": (change_tree, dict(mode="change", min_change=0.3 * np.asarray(change_tree.output_scale),
-                                     change_direction="up")),
+                                     change_direction="up", solver=SolverOptions(native=False))),   # the pure-JAX search's
         "band": (band_tree, dict(mode="target", target_band=True, target=np.asarray(band_tree.predict(states[::-1])),
-                                 target_tolerance=0.2, solver=SolverOptions(native=False))),   # the pure-JAX search's
+                                 target_tolerance=0.2, solver=SolverOptions(native=False))),
     }
     for name, (t, kwargs) in runs.items():
         results = {}
@@ -347,7 +351,8 @@ def test_nearest_leaves_first_with_immutables_and_more_explanations_than_nearest
     bounds hold with immutable features: the same bits as every leaf's optima."""
     states = np.random.default_rng(14).uniform(-1, 1, (100, 6)).astype(np.float32)
     t = _tree(6, 2, 60, 14)
-    kwargs = dict(mode="change", min_change=0.3 * np.asarray(t.output_scale), immutable=[1, 4], num_explanations=3)
+    kwargs = dict(mode="change", min_change=0.3 * np.asarray(t.output_scale), immutable=[1, 4], num_explanations=3,
+                  solver=SolverOptions(native=False))   # the pure-JAX search's
     results = {}
     for nearest in (10**6, 2):
         monkeypatch.setattr(branch_and_bound, "NEAREST_LEAVES", nearest)

@@ -1,8 +1,8 @@
-"""The native kernel of target mode's search (lmtcfe_jax.native) against the pure-JAX
-search it replaces on the CPU: built and used where it applies, the same optima (J never
-above the pure-JAX search's, which the exactness tests hold to float64 references; the
-hard band's D equal to it), the same statuses, and a state's result independent of its
-batch and of the threads."""
+"""The native kernel of the search (lmtcfe_jax.native) against the pure-JAX search it
+replaces on the CPU: built and used where it applies, the same optima (target mode's J
+never above the pure-JAX search's, which the exactness tests hold to float64 references;
+the hard band's and minimal change's D equal to it), the same statuses, and a state's
+result independent of its batch and of the threads."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def _docking_problem(count, seed=0):
     return tree, states, target
 
 
-def test_the_kernel_is_built_and_runs_target_mode_searches():
+def test_the_kernel_is_built_and_runs_the_searches_it_applies_to():
     assert native.available(), "lmtcfe_jax._native was not built: `pip install -e .` needs a C compiler"
     tree = random_tree(0, m=3, n=2, num_leaves=16)[0]
     states = random_states(tree, 4, 1)
@@ -42,6 +42,10 @@ def test_the_kernel_is_built_and_runs_target_mode_searches():
                          (dict(mode="target", target=np.zeros(2), target_band=True), True),
                          (dict(mode="target", target=np.zeros(2), target_band=True, output_bounds=(-1.0, 1.0)), True),
                          (dict(mode="target", target=np.zeros(2), target_band=True, sparsity=0.1), False),
+                         (dict(mode="change", min_change=0.5), True),
+                         (dict(mode="change", min_change=0.5, support="data", change_direction="up"), True),
+                         (dict(mode="change", min_change=0.5, sparsity=0.1), False),
+                         (dict(mode="change", min_change=0.5, candidates=4), False),
                          (dict(mode="contrast"), False)]:
         _, options = checked_inputs(tree, states, **{**_defaults(), **kwargs})
         assert native.applies(options, tree) == used, kwargs
@@ -91,24 +95,73 @@ def test_the_kernels_band_finds_the_pure_jax_searchs_optimum_on_the_docking_tree
         y = np.asarray(tree.predict(states))
         kwargs["output_bounds"] = (np.where(np.arange(y.shape[1]) == 0, np.quantile(y[:, 0], 0.2), -np.inf), np.inf)
     fast, reference = explain(tree, states, **kwargs), explain(tree, states, solver=PURE_JAX, **kwargs)
-    np.testing.assert_array_equal(np.asarray(fast.status), np.asarray(reference.status))
-    d_fast, d_ref = np.asarray(fast.objective, np.float64), np.asarray(reference.objective, np.float64)
-    finite = np.isfinite(d_ref)
-    np.testing.assert_array_equal(np.isfinite(d_fast), finite)
-    assert finite[:, 0].mean() > 0.15
-    # The kernel's LP in float64, the pure-JAX one in float32: never above it beyond that
-    # rounding, and equal to it almost everywhere.
-    assert np.all(d_fast[finite] <= d_ref[finite] * (1 + 1e-5) + 1e-7)
-    assert np.mean(np.abs(d_fast[finite] - d_ref[finite]) <= 1e-5 * d_ref[finite] + 1e-7) >= 0.98
+    _assert_same_distances(fast, reference)   # the kernel's LP in float64, the pure-JAX one in float32
     x_cf, leaf, valid = np.asarray(fast.x_cf), np.asarray(fast.leaf), np.asarray(fast.valid)
+    assert valid[:, 0].mean() > 0.15
     np.testing.assert_array_equal(np.asarray(tree.apply(x_cf[valid])), leaf[valid])
     assert np.all(np.asarray(fast.margin_tree)[valid] >= -1e-5)
     if immutable is not None:
         np.testing.assert_array_equal(x_cf[valid][:, immutable],
                                       np.broadcast_to(states[:, None], x_cf.shape)[valid][:, immutable])
     if k > 1:
-        assert np.all(np.diff(np.where(np.isfinite(d_fast), d_fast, 1e30), axis=1) >= 0)   # (empty slots last)
+        d = np.asarray(fast.objective, np.float64)
+        assert np.all(np.diff(np.where(np.isfinite(d), d, 1e30), axis=1) >= 0)   # (empty slots last)
         assert all(len(set(row[row >= 0])) == (row >= 0).sum() for row in leaf)
+
+
+@pytest.mark.parametrize("kwargs", [dict(support="data"),
+                                    dict(immutable=[2, 5], num_explanations=3, change_outputs=[0, 2],
+                                         change_direction=["up", "either", "down", "either", "either"])])
+def test_the_kernels_minimal_change_finds_the_pure_jax_searchs_optimum_on_the_docking_tree(kwargs):
+    """Minimal change: the same statuses and leaves, D equal to the pure-JAX search's to
+    its float32 rounding, the asked change met under the tree in the asked outputs and
+    directions, x' in its leaf, the immutables unchanged; k best in distinct leaves."""
+    tree, states, _ = _docking_problem(512, seed=11)
+    args = dict(mode="change", min_change=0.3 * np.asarray(tree.output_scale), **kwargs)
+    fast, reference = explain(tree, states, **args), explain(tree, states, solver=PURE_JAX, **args)
+    _assert_same_distances(fast, reference)
+    x_cf, leaf, valid = np.asarray(fast.x_cf), np.asarray(fast.leaf), np.asarray(fast.valid)
+    assert valid[:, 0].mean() > 0.9
+    np.testing.assert_array_equal(np.asarray(tree.apply(x_cf[valid])), leaf[valid])
+    assert np.all(np.asarray(fast.margin_tree)[valid] >= -1e-5)
+    change = np.asarray(fast.y_cf_tree) - np.asarray(fast.reference_output)[:, None]
+    if "change_outputs" in kwargs:   # output 0 up, output 2 down
+        output = np.asarray(fast.margin_output)[valid]
+        assert set(np.unique(output)) <= {0, 2}
+        assert np.all(change[valid][output == 0, 0] > 0) and np.all(change[valid][output == 2, 2] < 0)
+        immutable = kwargs["immutable"]
+        np.testing.assert_array_equal(x_cf[valid][:, immutable],
+                                      np.broadcast_to(states[:, None], x_cf.shape)[valid][:, immutable])
+        d = np.asarray(fast.objective, np.float64)
+        assert np.all(np.diff(np.where(np.isfinite(d), d, 1e30), axis=1) >= 0)
+        assert all(len(set(row[row >= 0])) == (row >= 0).sum() for row in leaf)
+    else:
+        assert np.mean(np.asarray(fast.in_support)[valid]) == 1.0
+
+
+def test_the_kernels_minimal_change_within_an_output_bound_on_the_pendulum_tree():
+    """One output, its change asked within an output bound: the same optima as the pure-JAX
+    search, and the bound held."""
+    tree, _ = policies.load_surrogate("pendulum")
+    states = random_states(tree, 512, 13)
+    bound = float(np.quantile(np.asarray(tree.predict(states))[:, 0], 0.3))
+    args = dict(mode="change", min_change=0.5, output_bounds=(bound, np.inf), support="data")
+    fast, reference = explain(tree, states, **args), explain(tree, states, solver=PURE_JAX, **args)
+    _assert_same_distances(fast, reference)
+    valid = np.asarray(fast.valid)
+    assert valid.mean() > 0.5
+    assert np.all(np.asarray(fast.y_cf_tree)[valid] >= bound - 1e-5 * float(tree.output_scale[0]))
+
+
+def _assert_same_distances(fast, reference):
+    """The same statuses and explained slots; D (float64 solves) never above the pure-JAX
+    search's (float32) beyond its rounding, and equal to it almost everywhere."""
+    np.testing.assert_array_equal(np.asarray(fast.status), np.asarray(reference.status))
+    d_fast, d_ref = np.asarray(fast.objective, np.float64), np.asarray(reference.objective, np.float64)
+    finite = np.isfinite(d_ref)
+    np.testing.assert_array_equal(np.isfinite(d_fast), finite)
+    assert np.all(d_fast[finite] <= d_ref[finite] * (1 + 1e-5) + 1e-7)
+    assert np.mean(np.abs(d_fast[finite] - d_ref[finite]) <= 1e-5 * d_ref[finite] + 1e-7) >= 0.98
 
 
 def _objective64(tree, states, target, result, beta):

@@ -15,9 +15,15 @@
    lmtcfe_jax.solve.active_set, from the box point nearest x); the point returned is
    rounded to float32 inside the box, and its J evaluated there in float64.
 
-   With the hard band (band = 1), J is the weighted L1 distance alone, subject to
-   e_lower <= e <= e_upper per state: the same search, with the band's bounds (below) and
-   its LP per leaf (the bounded dual simplex of lmtcfe_jax.minimal_change.solve_band_lps).
+   With a hard requirement on the output error e = y' - r, J is the weighted L1 distance
+   alone, subject to, per state:
+   - the hard band (requirement BAND): e_lower_i <= e_i <= e_upper_i for every output i,
+     with the band's bounds (below) and its LP per leaf (the bounded dual simplex of
+     lmtcfe_jax.minimal_change.solve_band_lps);
+   - minimal change (CHANGE): e_i in [lo_q, hi_q] for at least one of 2n intervals q (output
+     q mod n up, then down; an empty interval where a change is not asked), each a
+     fractional knapsack per leaf, solved in closed form (as
+     lmtcfe_jax.minimal_change.solve_change).
 
    States are dealt to threads a few at a time; a state's result depends on
    nothing but its own inputs. Built by setup.py as lmtcfe_jax._native and called from the
@@ -54,6 +60,8 @@ static inline v4d vabs(v4d a) { return (v4d)((v4i)a & (v4i){INT64_MAX, INT64_MAX
 #define MAX_M 32
 #define MAX_N 32
 
+enum { NONE = 0, BAND = 1, CHANGE = 2 };
+
 typedef struct {
     int S, m, n, L, k, max_steps;
     const float *x, *r;                 /* (S, m), (S, n) */
@@ -63,9 +71,9 @@ typedef struct {
     const float *w, *v, *change_tol;    /* (m,), (n,), (m,) */
     const uint8_t *immutable;           /* (m,) */
     double beta;
-    /* The hard band (target_band): J is the weighted L1 distance alone, subject to
-       e_lower <= e <= e_upper (the band within the output bounds), per state (S, n). */
-    int band, lp_max_pivots;
+    /* The hard requirement (NONE: the paper's objective): per state, the band's error bounds
+       (S, n), or minimal change's intervals (S, 2n), within the output bounds. */
+    int requirement, lp_max_pivots;
     const float *e_lower, *e_upper;
     double lp_tolerance, lp_pivot_tolerance;
     /* per leaf, shared: */
@@ -582,6 +590,58 @@ static double knapsack_cost(const Search *s, const double *c, double g0, double 
     return extra;
 }
 
+/* The move of knapsack_cost: from d0, the coordinates in order of price (ties to the lower
+   index, as lmtcfe_jax.minimal_change._knapsack_moves) fill the shortfall: d (m,). */
+static void knapsack_move(const Search *s, const double *c, double g0, double lo, double hi, const LeafProblem *p,
+                          double *d) {
+    const int m = s->m;
+    const int down = g0 > hi;
+    const double shortfall = g0 < lo ? lo - g0 : down ? g0 - hi : 0.0;
+    double price[MAX_M];
+    int order[MAX_M], count = 0;
+    for (int j = 0; j < m; j++) {
+        d[j] = p->d0[j];
+        double cj = down ? -c[j] : c[j];
+        double reach = cj > 0 ? p->du[j] - p->d0[j] : cj < 0 ? p->d0[j] - p->dl[j] : 0.0;
+        if (!(fabs(cj) * reach > 0)) continue;
+        price[j] = s->w[j] / fabs(cj);
+        int a = count++;   /* insertion by price: called once per explanation */
+        while (a > 0 && price[order[a - 1]] > price[j]) { order[a] = order[a - 1]; a--; }
+        order[a] = j;
+    }
+    double filled = 0;
+    for (int a = 0; a < count && filled < shortfall; a++) {
+        const int j = order[a];
+        double cj = down ? -c[j] : c[j], reach = cj > 0 ? p->du[j] - p->d0[j] : p->d0[j] - p->dl[j];
+        double used = MIN(shortfall - filled, fabs(cj) * reach);
+        d[j] = MIN(MAX(p->d0[j] + (cj > 0 ? 1 : -1) * used / fabs(cj), p->dl[j]), p->du[j]);
+        filled += used;
+    }
+}
+
+/* Minimal change in a leaf, exactly: the distance to the box plus the least knapsack cost
+   over the intervals q that e can reach, given e(d0) (e_near); the cheapest interval in
+   *ask (the first of equal ones). Intervals whose shortfall at d0 times the cheapest price
+   cannot beat ``enough`` (nor the cheapest so far) are skipped: +inf where none can. */
+static double change_optimum(const Search *s, const LeafProblem *p, int leaf, const double *e_near,
+                             const float *lo, const float *hi, double enough, int *ask) {
+    const int m = s->m, n = s->n;
+    const double distance = weighted_distance(s, p->d0);
+    const double *unit_price = s->band_price + AT(leaf / LEAF_BLOCK, n, leaf % LEAF_BLOCK);
+    double best = INFINITY;
+    for (int q = 0; q < 2 * n; q++) {
+        const int i = q % n;
+        if (!(lo[q] <= hi[q])) continue;
+        const double g = e_near[i], shortfall = MAX(MAX(lo[q] - g, g - hi[q]), 0.0);
+        if (shortfall > 0 && !(distance + shortfall * unit_price[(size_t)i * LEAF_BLOCK] < MIN(best, enough))) continue;
+        double c[MAX_M];
+        for (int j = 0; j < m; j++) c[j] = p->coef[i * m + j];
+        double cost = distance + knapsack_cost(s, c, g, lo[q], hi[q], p->d0, p->dl, p->du);
+        if (cost < best) { best = cost; *ask = q; }
+    }
+    return best;
+}
+
 /* The band's relaxation in a leaf, a lower bound on its LP (as the pure-JAX search's
    _leaf_optima): the distance to the box plus the larger of the missed bands summed into
    one, weighted by how far each is missed at d0 (u . e >= sum_i u_i times the edge it
@@ -757,6 +817,7 @@ typedef struct {
     double *start;    /* (L, m) coordinate-descent points of refined leaves */
     double *block_bound;   /* (B,) */
     double *e_near;        /* (n, B * LEAF_BLOCK) e(d0) of the opened blocks' leaves */
+    uint8_t *ask;          /* (L,) minimal change: each solved leaf's cheapest interval */
 } Scratch;
 
 /* Bounds are tightened lazily, only for the entry that is lowest: a block's bound, then
@@ -770,8 +831,8 @@ typedef struct {
 /* Every block's bound: the weighted L1 distance to the hull of its leaves' boxes (+inf
    where an immutable feature's value lies outside it) plus, in target mode, beta sum_i
    v_i times the squared distance of r_i from the hull of the leaves' output ranges; with
-   the band, +inf where that range misses an output's band. Loops over the blocks that
-   the compiler vectorises. */
+   the band, +inf where that range misses an output's band; with minimal change, +inf
+   where it misses every interval. Loops over the blocks that the compiler vectorises. */
 static void block_bounds(const Search *s, const float *x, const float *r, const float *e_lower,
                          const float *e_upper, double *bound) {
     const int m = s->m, n = s->n, B = s->B;
@@ -785,10 +846,23 @@ static void block_bounds(const Search *s, const float *x, const float *r, const 
             bound[b] += point == xj ? 0.0 : outside + wj * fabs(point - xj);
         }
     }
+    if (s->requirement == CHANGE) {
+        for (int b = 0; b < B; b++) {
+            int reach = 0;
+            for (int q = 0; q < 2 * n; q++) {
+                const int i = q % n;
+                const double e_low = s->hull_out_low[(size_t)i * B + b] - r[i];
+                const double e_high = s->hull_out_high[(size_t)i * B + b] - r[i];
+                reach |= e_lower[q] <= e_upper[q] && e_high >= e_lower[q] && e_low <= e_upper[q];
+            }
+            bound[b] += reach ? 0.0 : INFINITY;
+        }
+        return;
+    }
     for (int i = 0; i < n; i++) {
         const double *low = s->hull_out_low + (size_t)i * B, *high = s->hull_out_high + (size_t)i * B;
         const double ri = r[i], weight = s->beta * s->v[i];
-        if (s->band) {   /* +inf where the hull's output range misses the band */
+        if (s->requirement == BAND) {   /* +inf where the hull's output range misses the band */
             const double lo = ri + e_lower[i], hi = ri + e_upper[i];
             for (int b = 0; b < B; b++) bound[b] += low[b] > hi || high[b] < lo ? INFINITY : 0.0;
             continue;
@@ -832,13 +906,17 @@ static void box_distances(const Search *s, const float *x, int b, v4d near[][HAL
    beta (s_i - t)^2, s_i = |V_i^1/2 e_i(d0)|, a Huber function of s_i, for each output i).
    The band: +inf where an output's range over the box misses its band, else the largest
    over outputs of the band's shortfall at d0 times the cheapest mutable feature's
-   w_j / |C_ij|. */
+   w_j / |C_ij|. Minimal change: the least such term over the intervals the range meets
+   (+inf where it meets none). */
 static void leaf_bounds(const Search *s, const float *x, const float *r, const float *e_lower, const float *e_upper,
                         int b, double *bound, double *e_near) {
     const int m = s->m, n = s->n;
-    v4d near[MAX_M][HALVES], total[HALVES], interval[HALVES], axis[HALVES];
+    v4d near[MAX_M][HALVES], total[HALVES], interval[HALVES], axis[HALVES], cheapest[HALVES];
     box_distances(s, x, b, near, total);
-    for (int h = 0; h < HALVES; h++) interval[h] = axis[h] = splat(0.0);
+    for (int h = 0; h < HALVES; h++) {
+        interval[h] = axis[h] = splat(0.0);
+        cheapest[h] = splat(INFINITY);
+    }
     const double q = s->beta;
     for (int i = 0; i < n; i++) {
         const size_t row = AT(b, n, 0) + (size_t)i * LEAF_BLOCK;
@@ -854,11 +932,21 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, const f
                 if (s->immutable[j]) fixed += term;
             }
             if (e_near) memcpy(e_near + (size_t)i * s->B * LEAF_BLOCK + AT(b, 1, 4 * h), &e, sizeof(e));
-            if (s->band) {
+            const v4d *unit_price = (const v4d *)(s->band_price + row);
+            if (s->requirement == CHANGE) {
+                for (int side = 0; side < 2; side++) {
+                    const v4d lo = splat(e_lower[side * n + i]), hi = splat(e_upper[side * n + i]);
+                    v4d misses = (v4d)((low[h] + fixed - ri > hi) | (high[h] + fixed - ri < lo) | (lo > hi));
+                    v4d shortfall = vmax(vmax(lo - e, e - hi), splat(0.0));
+                    v4d cost = select(shortfall > splat(0.0), shortfall * unit_price[h], splat(0.0));
+                    cheapest[h] = vmin(cheapest[h], select((v4i)misses, splat(INFINITY), cost));
+                }
+                continue;
+            }
+            if (s->requirement == BAND) {
                 const v4d lo = splat(e_lower[i]), hi = splat(e_upper[i]);
                 v4d misses = (v4d)((low[h] + fixed - ri > hi) | (high[h] + fixed - ri < lo));
                 v4d shortfall = vmax(vmax(lo - e, e - hi), splat(0.0));
-                const v4d *unit_price = (const v4d *)(s->band_price + row);
                 interval[h] += select((v4i)misses, splat(INFINITY), splat(0.0));
                 axis[h] = vmax(axis[h], select(shortfall > splat(0.0), shortfall * unit_price[h], splat(0.0)));
                 continue;
@@ -871,7 +959,8 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, const f
         }
     }
     for (int h = 0; h < HALVES; h++) {
-        v4d out = total[h] + (s->band ? interval[h] + axis[h] : vmax(interval[h], axis[h]));
+        v4d out = total[h] + (s->requirement == CHANGE ? cheapest[h]
+                              : s->requirement == BAND ? interval[h] + axis[h] : vmax(interval[h], axis[h]));
         memcpy(bound + 4 * h, &out, sizeof(out));
     }
 }
@@ -881,7 +970,8 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, const f
 static void search_state(const Search *s, int state, Scratch *w) {
     const int m = s->m, n = s->n, L = s->L, k = s->k, B = s->B;
     const float *x = s->x + (size_t)state * m, *r = s->r + (size_t)state * n;
-    const float *e_lower = s->e_lower + (size_t)state * n, *e_upper = s->e_upper + (size_t)state * n;
+    const int intervals = s->requirement == CHANGE ? 2 * n : n;
+    const float *e_lower = s->e_lower + (size_t)state * intervals, *e_upper = s->e_upper + (size_t)state * intervals;
     float *best_x = s->x_cf + (size_t)state * k * m;
     int32_t *best_leaf = s->leaf_out + (size_t)state * k;
     float *best_j = s->objective + (size_t)state * k;
@@ -928,7 +1018,25 @@ static void search_state(const Search *s, int state, Scratch *w) {
         }
         const int leaf = top.leaf;
         double *start = w->start + (size_t)leaf * m;
-        if (!s->band && w->tier[leaf] == 0) {   /* the one-output bound at d0, from e(d0) kept when bounded */
+        if (s->requirement == CHANGE && w->tier[leaf] == 0) {   /* minimal change: the leaf's optimum */
+            leaf_box(s, leaf, x, &p);
+            double e_near[MAX_N];
+            for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
+            int ask = 0;
+            const double optimum = change_optimum(s, &p, leaf, e_near, e_lower, e_upper, best_exact[k - 1] / SLACK,
+                                                  &ask);
+            counts[1]++;
+            if (!(optimum * SLACK < best_exact[k - 1])) {
+                heap_pop(w->heap, &size);
+                continue;
+            }
+            w->tier[leaf]++;
+            w->ask[leaf] = (uint8_t)ask;
+            w->heap[0].bound = MAX(top.bound, optimum * SLACK);
+            sift_down(w->heap, size, 0);
+            continue;
+        }
+        if (s->requirement == NONE && w->tier[leaf] == 0) {   /* the one-output bound at d0, from e(d0) kept when bounded */
             leaf_box(s, leaf, x, &p);
             double e_near[MAX_N];
             for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
@@ -940,7 +1048,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
             continue;
         }
         leaf_problem(s, leaf, x, r, &p);
-        if (s->band && w->tier[leaf] == 0) {   /* the band: its relaxation, then the LP */
+        if (s->requirement == BAND && w->tier[leaf] == 0) {   /* the band: its relaxation, then the LP */
             counts[1]++;
             w->tier[leaf]++;
             const double enough = best_exact[k - 1] / SLACK;
@@ -949,7 +1057,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
             continue;
         }
         /* One output: the nearest-point bound is the leaf's optimum, solved in closed form. */
-        if (!s->band && n > 1 && w->tier[leaf] == 1) {   /* the bound again after coordinate descent */
+        if (s->requirement == NONE && n > 1 && w->tier[leaf] == 1) {   /* the bound again after coordinate descent */
             double e_dir[MAX_N], e_near[MAX_N];
             coordinate_descent(s, &p, start, REFINE_SWEEPS);
             errors_at(s, &p, start, e_dir);
@@ -962,7 +1070,15 @@ static void search_state(const Search *s, int state, Scratch *w) {
         }
         heap_pop(w->heap, &size);
         double d[MAX_M];
-        if (s->band) {
+        const int ask = s->requirement == CHANGE ? w->ask[leaf] : 0, asked_output = ask % n;
+        if (s->requirement == CHANGE) {
+            double c[MAX_M];
+            for (int j = 0; j < m; j++) c[j] = p.coef[asked_output * m + j];
+            double e_near = p.e0[asked_output];
+            for (int j = 0; j < m; j++) e_near += c[j] * p.d0[j];
+            counts[3]++;
+            knapsack_move(s, c, e_near, e_lower[ask], e_upper[ask], &p, d);
+        } else if (s->requirement == BAND) {
             counts[3]++;
             if (!band_lp(s, &p, e_lower, e_upper, d)) continue;   /* the box does not meet the band */
         } else if (n == 1) {
@@ -973,18 +1089,24 @@ static void search_state(const Search *s, int state, Scratch *w) {
             memcpy(d, start, sizeof(double) * m);
             solve_leaf(s, &p, d);
         }
-        /* Round to float32 inside the box; in target mode features that barely moved stay
-           at x (the band's LP point is kept as it is: it meets the band). */
+        /* Round to float32 inside the box; with the paper's objective features that barely
+           moved stay at x (with a requirement the point is kept as it is: it meets it). */
         float point[MAX_M];
         double moved[MAX_M];
         for (int j = 0; j < m; j++) {
-            float v = !s->band && fabs(d[j]) <= s->change_tol[j] ? x[j] : (float)(x[j] + d[j]);
+            float v = s->requirement == NONE && fabs(d[j]) <= s->change_tol[j] ? x[j] : (float)(x[j] + d[j]);
             float low = (float)(x[j] + p.dl[j]), high = (float)(x[j] + p.du[j]);
             v = v < low ? low : v > high ? high : v;
             point[j] = v;
             moved[j] = (double)v - x[j];
         }
-        double value = s->band ? weighted_distance(s, moved) : leaf_objective(s, p.coef, p.e0, moved);
+        if (s->requirement == CHANGE) {   /* the change still met at the rounded point (to 1e-5 output scales) */
+            double e[MAX_N];
+            errors_at(s, &p, moved, e);
+            const double miss = MAX(MAX(e_lower[ask] - e[asked_output], e[asked_output] - e_upper[ask]), 0.0);
+            if (!(miss * s->root_v[asked_output] <= 1e-5)) continue;
+        }
+        double value = s->requirement != NONE ? weighted_distance(s, moved) : leaf_objective(s, p.coef, p.e0, moved);
         if (!(value < best_exact[k - 1])) continue;
         int q = k - 1;
         while (q > 0 && best_exact[q - 1] > value) {
@@ -1016,8 +1138,8 @@ static void *run_share(void *arg) {
     Share *share = (Share *)arg;
     const Search *s = share->search;
     Scratch w = {malloc(sizeof(Entry) * (size_t)(s->B + s->L)), malloc(s->L), malloc(sizeof(double) * (size_t)s->L * s->m),
-                 malloc(sizeof(double) * s->B), malloc(sizeof(double) * (size_t)s->n * s->B * LEAF_BLOCK)};
-    if (!w.heap || !w.tier || !w.start || !w.block_bound || !w.e_near) {
+                 malloc(sizeof(double) * s->B), malloc(sizeof(double) * (size_t)s->n * s->B * LEAF_BLOCK), malloc(s->L)};
+    if (!w.heap || !w.tier || !w.start || !w.block_bound || !w.e_near || !w.ask) {
         share->failed = 1;
     } else {
         for (;;) {
@@ -1032,20 +1154,23 @@ static void *run_share(void *arg) {
     free(w.start);
     free(w.block_bound);
     free(w.e_near);
+    free(w.ask);
     return NULL;
 }
 
 /* Returns 0 on success, 1 for sizes out of range, 2 when memory or threads ran out. */
-int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int threads, int bounds_only, int band,
+int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int threads, int bounds_only, int requirement,
                          int lp_max_pivots, const float *x, const float *r, const float *e_lower, const float *e_upper,
                          const float *lower, const float *upper, const uint8_t *leaf_ok, const float *coef,
                          const float *intercept, const float *w, const float *v, const float *change_tol,
                          const uint8_t *immutable, float beta, float lp_tolerance, float lp_pivot_tolerance,
                          float *x_cf, int32_t *leaf_out, float *objective, uint8_t *any_feasible, int32_t *counts) {
-    if (m < 1 || m > MAX_M || n < 1 || n > MAX_N || k < 1 || k > 64 || L < 1 || S < 0) return 1;
+    if (m < 1 || m > MAX_M || n < 1 || n > MAX_N || k < 1 || k > 64 || L < 1 || S < 0 || requirement < NONE ||
+        requirement > CHANGE)
+        return 1;
     Search s = {.S = S, .m = m, .n = n, .L = L, .k = k, .max_steps = max_steps, .x = x, .r = r, .lower = lower,
                 .upper = upper, .leaf_ok = leaf_ok, .coef = coef, .intercept = intercept, .w = w, .v = v,
-                .change_tol = change_tol, .immutable = immutable, .beta = beta, .band = band,
+                .change_tol = change_tol, .immutable = immutable, .beta = beta, .requirement = requirement,
                 .lp_max_pivots = lp_max_pivots, .e_lower = e_lower, .e_upper = e_upper, .lp_tolerance = lp_tolerance,
                 .lp_pivot_tolerance = lp_pivot_tolerance, .x_cf = x_cf, .leaf_out = leaf_out, .objective = objective,
                 .any_feasible = any_feasible, .counts = counts, .bounds_only = bounds_only};
@@ -1092,10 +1217,11 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
 }
 
 /* The XLA FFI handler. Arguments: x (S, m), r (S, n), e_lower, e_upper (S, n) (the band's
-   error bounds; read with the band only), lower, upper (L, m) float32, leaf_ok (L,) uint8,
-   coef (L, n, m), intercept (L, n), w (m,), v (n,), change_tol (m,) float32, immutable
-   (m,) uint8, float32 (3,) beta, the LP's tolerance and pivot tolerance, and int32 (6,) k,
-   max_steps, threads, bounds_only, band, the LP's most pivots. Results: x_cf (S, k, m)
+   error bounds), (S, 2n) (minimal change's intervals) or unread (NONE), lower, upper (L, m)
+   float32, leaf_ok (L,) uint8, coef (L, n, m), intercept (L, n), w (m,), v (n,),
+   change_tol (m,) float32, immutable (m,) uint8, float32 (3,) beta, the LP's tolerance and
+   pivot tolerance, and int32 (6,) k, max_steps, threads, bounds_only, the requirement (NONE,
+   BAND, CHANGE), the LP's most pivots. Results: x_cf (S, k, m)
    float32, leaf (S, k) int32, J (S, k) float32, any_feasible (S,) uint8, counts (S, 4)
    int32. */
 static void *buffer_data(void *const *list, int i) { return ((const XLA_FFI_Buffer *)list[i])->data; }
@@ -1119,6 +1245,14 @@ XLA_FFI_Error *lmtcfe_target_search_ffi(XLA_FFI_CallFrame *frame) {
     }
     const float *real = buffer_data(in, 13);
     const int32_t *param = buffer_data(in, 14);
+    const int64_t intervals = (param[4] == CHANGE ? 2 : 1) * buffer_dim(in, 1, 1);
+    if (param[4] != NONE && (buffer_dim(in, 2, 1) != intervals || buffer_dim(in, 3, 1) != intervals)) {
+        XLA_FFI_Error_Create_Args error = {sizeof(error), NULL,
+                                           "lmtcfe_target_search: e_lower, e_upper: expected (S, n) with the band, "
+                                           "(S, 2n) with minimal change",
+                                           XLA_FFI_Error_Code_INVALID_ARGUMENT};
+        return api->XLA_FFI_Error_Create(&error);
+    }
     int status = lmtcfe_target_search(
         (int)buffer_dim(in, 0, 0), (int)buffer_dim(in, 0, 1), (int)buffer_dim(in, 1, 1), (int)buffer_dim(in, 7, 0),
         param[0], param[1], param[2], param[3], param[4], param[5], buffer_data(in, 0), buffer_data(in, 1),
