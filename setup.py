@@ -1,4 +1,4 @@
-"""The native CPU kernel of target mode's search (lmtcfe_jax/csrc/target_search.c), built
+"""The native CPU kernel of the search (lmtcfe_jax/csrc/target_search.c), built
 twice: lmtcfe_jax._native for any x86-64 or other CPU, and lmtcfe_jax._native_avx2 with
 AVX2 and FMA (loaded where the CPU has them; side by side 1.4x faster). Everything else is
 in pyproject.toml. Both optional: where one cannot be compiled the package installs

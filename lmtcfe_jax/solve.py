@@ -54,8 +54,8 @@ class SolverOptions(NamedTuple):
     # Target mode with several outputs: coordinate-descent sweeps of the refined bound that
     # open leaves get before they are solved (0: none; see problem.refined_lower_bound).
     refine_sweeps: int = 8
-    # Target mode over every leaf without L0 or a projection (the paper's objective without
-    # output bounds, or the hard band), on the CPU: the search in the native kernel
+    # The search over every leaf without L0 or a projection (target mode: the paper's
+    # objective without output bounds, or the hard band; minimal change), on the CPU: in the native kernel
     # (lmtcfe_jax.native) where it was built; False: the pure-JAX search.
     native: bool = True
 

@@ -1,4 +1,4 @@
-/* Exact target-mode search over every leaf of a linear model tree, one state at a time.
+/* Exact search over every leaf of a linear model tree, one state at a time.
 
    For a state x, its target r and a leaf l with model y' = C x' + b, J is
        sum_j w_j |x'_j - x_j| + beta sum_i v_i (y'_i - r_i)^2
@@ -70,6 +70,7 @@ typedef struct {
     const float *coef, *intercept;      /* (L, n, m), (L, n) */
     const float *w, *v, *change_tol;    /* (m,), (n,), (m,) */
     const uint8_t *immutable;           /* (m,) */
+    int num_immutable, immutable_index[MAX_M];   /* the immutable features */
     double beta;
     /* The hard requirement (NONE: the paper's objective): per state, the band's error bounds
        (S, n), or minimal change's intervals (S, 2n), within the output bounds. */
@@ -881,19 +882,22 @@ static void box_distances(const Search *s, const float *x, int b, v4d near[][HAL
     const int m = s->m;
     const v4d *closed = (const v4d *)(s->closed + AT(b, 1, 0));
     for (int h = 0; h < HALVES; h++) total[h] = closed[h];
+    const double *box_low = s->box_low + AT(b, m, 0), *box_high = s->box_high + AT(b, m, 0);
     for (int j = 0; j < m; j++) {
-        const v4d *lo = (const v4d *)(s->box_low + AT(b, m, 0) + (size_t)j * LEAF_BLOCK);
-        const v4d *hi = (const v4d *)(s->box_high + AT(b, m, 0) + (size_t)j * LEAF_BLOCK);
+        const v4d *lo = (const v4d *)(box_low + (size_t)j * LEAF_BLOCK);
+        const v4d *hi = (const v4d *)(box_high + (size_t)j * LEAF_BLOCK);
         const v4d xj = splat(x[j]), wj = splat(s->w[j]);
-        for (int h = 0; h < HALVES; h++) {
-            if (s->immutable[j]) {
+        if (s->immutable[j]) {
+            for (int h = 0; h < HALVES; h++) {
                 near[j][h] = xj;
                 total[h] += select((lo[h] <= xj) & (xj <= hi[h]), splat(0.0), splat(INFINITY));
-            } else {
-                v4d point = vmin(vmax(xj, lo[h]), hi[h]);
-                near[j][h] = point;
-                total[h] += wj * vabs(point - xj);
             }
+            continue;
+        }
+        for (int h = 0; h < HALVES; h++) {
+            v4d point = vmin(vmax(xj, lo[h]), hi[h]);
+            near[j][h] = point;
+            total[h] += wj * vabs(point - xj);
         }
     }
 }
@@ -924,13 +928,22 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, const f
         const v4d *price = (const v4d *)(s->axis_price + row), *intercept = (const v4d *)(s->block_intercept + row);
         const double *c_i = s->block_coef + AT(b, n * m, 0) + (size_t)i * m * LEAF_BLOCK;
         const v4d ri = splat(r[i]), weight = splat(q * s->v[i]), root_v = splat(s->root_v[i]);
+        v4d at_near[HALVES], fixed_part[HALVES];   /* e_i at d0; the immutable features' part of it */
         for (int h = 0; h < HALVES; h++) {
-            v4d e = intercept[h] - ri, fixed = splat(0.0);   /* e_i at d0; the immutable features' part of it */
-            for (int j = 0; j < m; j++) {
-                v4d term = ((const v4d *)(c_i + (size_t)j * LEAF_BLOCK))[h] * near[j][h];
-                e += term;
-                if (s->immutable[j]) fixed += term;
-            }
+            at_near[h] = intercept[h] - ri;
+            fixed_part[h] = splat(0.0);
+        }
+        for (int j = 0; j < m; j++) {
+            const v4d *c_ij = (const v4d *)(c_i + (size_t)j * LEAF_BLOCK);
+            for (int h = 0; h < HALVES; h++) at_near[h] += c_ij[h] * near[j][h];
+        }
+        for (int a = 0; a < s->num_immutable; a++) {
+            const int j = s->immutable_index[a];
+            const v4d *c_ij = (const v4d *)(c_i + (size_t)j * LEAF_BLOCK);
+            for (int h = 0; h < HALVES; h++) fixed_part[h] += c_ij[h] * near[j][h];
+        }
+        for (int h = 0; h < HALVES; h++) {
+            const v4d e = at_near[h], fixed = fixed_part[h];
             if (e_near) memcpy(e_near + (size_t)i * s->B * LEAF_BLOCK + AT(b, 1, 4 * h), &e, sizeof(e));
             const v4d *unit_price = (const v4d *)(s->band_price + row);
             if (s->requirement == CHANGE) {
@@ -1191,6 +1204,8 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
         else status = 2;
     }
     for (int i = 0; i < n; i++) s.root_v[i] = sqrt((double)v[i]);
+    for (int j = 0; j < m; j++)
+        if (immutable[j]) s.immutable_index[s.num_immutable++] = j;
     if (!status) {
         precompute_leaves(&s);
         if (threads < 1) threads = 1;
