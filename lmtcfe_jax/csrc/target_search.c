@@ -816,7 +816,7 @@ typedef struct {
     Entry *heap;      /* (B + L,) blocks as entries L + b */
     uint8_t *tier;    /* (L,) how far each leaf's bound has been refined */
     double *start;    /* (L, m) coordinate-descent points of refined leaves */
-    double *block_bound;   /* (B,) */
+    double *block_bound, *block_missed;   /* (B,) each */
     double *e_near;        /* (n, B * LEAF_BLOCK) e(d0) of the opened blocks' leaves */
     uint8_t *ask;          /* (L,) minimal change: each solved leaf's cheapest interval */
 } Scratch;
@@ -835,7 +835,7 @@ typedef struct {
    the band, +inf where that range misses an output's band; with minimal change, +inf
    where it misses every interval. Loops over the blocks that the compiler vectorises. */
 static void block_bounds(const Search *s, const float *x, const float *r, const float *e_lower,
-                         const float *e_upper, double *bound) {
+                         const float *e_upper, double *bound, double *missed) {
     const int m = s->m, n = s->n, B = s->B;
     for (int b = 0; b < B; b++) bound[b] = s->hull_closed[b];
     for (int j = 0; j < m; j++) {
@@ -847,17 +847,16 @@ static void block_bounds(const Search *s, const float *x, const float *r, const 
             bound[b] += point == xj ? 0.0 : outside + wj * fabs(point - xj);
         }
     }
-    if (s->requirement == CHANGE) {
-        for (int b = 0; b < B; b++) {
-            int reach = 0;
-            for (int q = 0; q < 2 * n; q++) {
-                const int i = q % n;
-                const double e_low = s->hull_out_low[(size_t)i * B + b] - r[i];
-                const double e_high = s->hull_out_high[(size_t)i * B + b] - r[i];
-                reach |= e_lower[q] <= e_upper[q] && e_high >= e_lower[q] && e_low <= e_upper[q];
-            }
-            bound[b] += reach ? 0.0 : INFINITY;
+    if (s->requirement == CHANGE) {   /* missed[b]: +inf until an interval meets the block's range */
+        for (int b = 0; b < B; b++) missed[b] = INFINITY;
+        for (int q = 0; q < 2 * n; q++) {
+            const int i = q % n;
+            const double *low = s->hull_out_low + (size_t)i * B, *high = s->hull_out_high + (size_t)i * B;
+            const double lo = r[i] + e_lower[q], hi = r[i] + e_upper[q];
+            if (!(e_lower[q] <= e_upper[q])) continue;
+            for (int b = 0; b < B; b++) missed[b] = high[b] >= lo && low[b] <= hi ? 0.0 : missed[b];
         }
+        for (int b = 0; b < B; b++) bound[b] += missed[b];
         return;
     }
     for (int i = 0; i < n; i++) {
@@ -933,6 +932,7 @@ static void leaf_bounds(const Search *s, const float *x, const float *r, const f
             at_near[h] = intercept[h] - ri;
             fixed_part[h] = splat(0.0);
         }
+#pragma GCC unroll 8
         for (int j = 0; j < m; j++) {
             const v4d *c_ij = (const v4d *)(c_i + (size_t)j * LEAF_BLOCK);
             for (int h = 0; h < HALVES; h++) at_near[h] += c_ij[h] * near[j][h];
@@ -1008,7 +1008,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
         s->any_feasible[state] = (uint8_t)feasible;
         return;
     }
-    block_bounds(s, x, r, e_lower, e_upper, w->block_bound);
+    block_bounds(s, x, r, e_lower, e_upper, w->block_bound, w->block_missed);
     for (int b = 0; b < B; b++)
         if (w->block_bound[b] < INFINITY) w->heap[size++] = (Entry){w->block_bound[b] * SLACK, L + b};
     for (int i = size / 2 - 1; i >= 0; i--) sift_down(w->heap, size, i);
@@ -1151,8 +1151,9 @@ static void *run_share(void *arg) {
     Share *share = (Share *)arg;
     const Search *s = share->search;
     Scratch w = {malloc(sizeof(Entry) * (size_t)(s->B + s->L)), malloc(s->L), malloc(sizeof(double) * (size_t)s->L * s->m),
-                 malloc(sizeof(double) * s->B), malloc(sizeof(double) * (size_t)s->n * s->B * LEAF_BLOCK), malloc(s->L)};
-    if (!w.heap || !w.tier || !w.start || !w.block_bound || !w.e_near || !w.ask) {
+                 malloc(sizeof(double) * s->B), malloc(sizeof(double) * s->B),
+                 malloc(sizeof(double) * (size_t)s->n * s->B * LEAF_BLOCK), malloc(s->L)};
+    if (!w.heap || !w.tier || !w.start || !w.block_bound || !w.block_missed || !w.e_near || !w.ask) {
         share->failed = 1;
     } else {
         for (;;) {
@@ -1166,6 +1167,7 @@ static void *run_share(void *arg) {
     free(w.tier);
     free(w.start);
     free(w.block_bound);
+    free(w.block_missed);
     free(w.e_near);
     free(w.ask);
     return NULL;
