@@ -647,16 +647,14 @@ static double change_optimum(const Search *s, const LeafProblem *p, int leaf, co
    _leaf_optima): the distance to the box plus the larger of the missed bands summed into
    one, weighted by how far each is missed at d0 (u . e >= sum_i u_i times the edge it
    must reach; with several outputs), and every output's band alone. Returns as soon as
-   the bound reaches ``enough`` (the leaf cannot beat the k-th best D). */
-static double band_relaxation(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper,
-                              double enough) {
+   the bound reaches ``enough`` (the leaf cannot beat the k-th best D). g = e(d0). */
+static double band_relaxation(const Search *s, const LeafProblem *p, const double *g, const float *e_lower,
+                              const float *e_upper, double enough) {
     const int m = s->m, n = s->n;
     const double *d0 = p->d0;
-    double g[MAX_N], combined[MAX_M] = {0}, distance = weighted_distance(s, d0), g_combined = 0, edge = 0;
+    double combined[MAX_M] = {0}, distance = weighted_distance(s, d0), g_combined = 0, edge = 0;
     for (int i = 0; i < n; i++) {
         const double lo = e_lower[i], hi = e_upper[i];
-        g[i] = p->e0[i];
-        for (int j = 0; j < m; j++) g[i] += p->coef[i * m + j] * d0[j];
         double u = lo > hi ? 0.0 : g[i] < lo ? s->v[i] * (lo - g[i]) : g[i] > hi ? -s->v[i] * (g[i] - hi) : 0.0;
         edge += u > 0 ? u * lo : u < 0 ? u * hi : 0.0;
         g_combined += u * g[i];
@@ -679,10 +677,11 @@ static double band_relaxation(const Search *s, const LeafProblem *p, const float
    the basis the errors at first; each pivot brings the most violated error (in output
    scales) to its band's edge by the move of least reduced cost per unit of it. Returns
    1 with d (m,) where optimal, 0 where no point of the box meets the band (or the pivots
-   ran out). */
+   ran out). e_near = e(d0). */
 #define MAX_COLUMNS (2 * MAX_M + MAX_N)
 
-static int band_lp(const Search *s, const LeafProblem *p, const float *e_lower, const float *e_upper, double *d) {
+static int band_lp(const Search *s, const LeafProblem *p, const double *e_near, const float *e_lower,
+                   const float *e_upper, double *d) {
     const int m = s->m, n = s->n, N = 2 * m + n;
     const double *d0 = p->d0;
     double low[MAX_COLUMNS], high[MAX_COLUMNS], scale[MAX_COLUMNS], reduced[MAX_COLUMNS];
@@ -702,15 +701,13 @@ static int band_lp(const Search *s, const LeafProblem *p, const float *e_lower, 
         high[col] = row_high[i] = e_upper[i];
         scale[col] = row_scale[i] = 1 / s->root_v[i];
         reduced[col] = 0;
-        double e = p->e0[i];
         for (int j = 0; j < m; j++) {
             const double c = p->coef[i * m + j];
             tableau[i][j] = -c;
             tableau[i][m + j] = c;
-            e += c * d0[j];
         }
         for (int k = 0; k < n; k++) tableau[i][2 * m + k] = k == i;
-        value[i] = e;
+        value[i] = e_near[i];
         basis[i] = col;
     }
     for (int j = 0; j < N; j++) {
@@ -1031,10 +1028,10 @@ static void search_state(const Search *s, int state, Scratch *w) {
         }
         const int leaf = top.leaf;
         double *start = w->start + (size_t)leaf * m;
+        double e_near[MAX_N];   /* e(d0), kept when the leaf's block was bounded */
+        for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
         if (s->requirement == CHANGE && w->tier[leaf] == 0) {   /* minimal change: the leaf's optimum */
             leaf_box(s, leaf, x, &p);
-            double e_near[MAX_N];
-            for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
             int ask = 0;
             const double optimum = change_optimum(s, &p, leaf, e_near, e_lower, e_upper, best_exact[k - 1] / SLACK,
                                                   &ask);
@@ -1049,10 +1046,8 @@ static void search_state(const Search *s, int state, Scratch *w) {
             sift_down(w->heap, size, 0);
             continue;
         }
-        if (s->requirement == NONE && w->tier[leaf] == 0) {   /* the one-output bound at d0, from e(d0) kept when bounded */
+        if (s->requirement == NONE && w->tier[leaf] == 0) {   /* the one-output bound at d0 */
             leaf_box(s, leaf, x, &p);
-            double e_near[MAX_N];
-            for (int i = 0; i < n; i++) e_near[i] = w->e_near[(size_t)i * B * LEAF_BLOCK + leaf];
             memcpy(start, p.d0, sizeof(double) * m);
             counts[1]++;
             w->tier[leaf]++;
@@ -1060,21 +1055,21 @@ static void search_state(const Search *s, int state, Scratch *w) {
             sift_down(w->heap, size, 0);
             continue;
         }
-        leaf_problem(s, leaf, x, r, &p);
+        if (s->requirement == BAND) leaf_box(s, leaf, x, &p);   /* (the band reads e(d0) alone) */
+        else leaf_problem(s, leaf, x, r, &p);
         if (s->requirement == BAND && w->tier[leaf] == 0) {   /* the band: its relaxation, then the LP */
             counts[1]++;
             w->tier[leaf]++;
             const double enough = best_exact[k - 1] / SLACK;
-            w->heap[0].bound = MAX(top.bound, band_relaxation(s, &p, e_lower, e_upper, enough) * SLACK);
+            w->heap[0].bound = MAX(top.bound, band_relaxation(s, &p, e_near, e_lower, e_upper, enough) * SLACK);
             sift_down(w->heap, size, 0);
             continue;
         }
         /* One output: the nearest-point bound is the leaf's optimum, solved in closed form. */
         if (s->requirement == NONE && n > 1 && w->tier[leaf] == 1) {   /* the bound again after coordinate descent */
-            double e_dir[MAX_N], e_near[MAX_N];
+            double e_dir[MAX_N];
             coordinate_descent(s, &p, start, REFINE_SWEEPS);
             errors_at(s, &p, start, e_dir);
-            errors_at(s, &p, p.d0, e_near);
             counts[2]++;
             w->tier[leaf]++;
             w->heap[0].bound = MAX(top.bound, bound_along(s, &p, e_dir, e_near) * SLACK);
@@ -1087,13 +1082,11 @@ static void search_state(const Search *s, int state, Scratch *w) {
         if (s->requirement == CHANGE) {
             double c[MAX_M];
             for (int j = 0; j < m; j++) c[j] = p.coef[asked_output * m + j];
-            double e_near = p.e0[asked_output];
-            for (int j = 0; j < m; j++) e_near += c[j] * p.d0[j];
             counts[3]++;
-            knapsack_move(s, c, e_near, e_lower[ask], e_upper[ask], &p, d);
+            knapsack_move(s, c, e_near[asked_output], e_lower[ask], e_upper[ask], &p, d);
         } else if (s->requirement == BAND) {
             counts[3]++;
-            if (!band_lp(s, &p, e_lower, e_upper, d)) continue;   /* the box does not meet the band */
+            if (!band_lp(s, &p, e_near, e_lower, e_upper, d)) continue;   /* the box does not meet the band */
         } else if (n == 1) {
             counts[3]++;
             one_output_minimiser(s, &p, d);
