@@ -43,3 +43,23 @@ def test_a_library_program_runs_on_its_own_and_inside_jit_vmap_and_grad():
 def test_static_arguments_pass_through():
     program = jit(lambda x, power: x ** power, static_argnames="power")
     assert float(program(jnp.float32(3.0), power=2)) == 9.0
+
+
+def test_explain_inside_a_users_jit_equals_explain_on_its_own():
+    """A user's jax.jit compiles with YNNPACK fusions (no COMPILER_OPTIONS): the hard band's
+    pure-JAX search there gives explain()'s own optima. On jax 0.10.2 (excluded by the
+    package) 294 of these 512 states got others: its XLA:CPU miscomputed the leaves' sums."""
+    from lmtcfe_jax import explain, policies
+    from lmtcfe_jax.solve import SolverOptions
+    from conftest import random_states
+
+    tree, _ = policies.load_surrogate("docking")
+    states = random_states(tree, 512, 0)
+    y = np.asarray(tree.predict(states))
+    target = (y + np.random.default_rng(0).normal(size=y.shape) * np.asarray(tree.output_scale)).astype(np.float32)
+    kwargs = dict(mode="target", target_band=True, target_tolerance=0.2, solver=SolverOptions(native=False))
+    alone = explain(tree, states, target=target, **kwargs)
+    inside = jax.jit(lambda s, t: explain(tree, s, target=t, **kwargs))(states, target)
+    assert np.isfinite(np.asarray(alone.objective[:, 0])).mean() > 0.5
+    np.testing.assert_allclose(np.asarray(inside.objective), np.asarray(alone.objective), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(inside.status), np.asarray(alone.status))
