@@ -179,15 +179,21 @@ def native_breakdown(tree, states, targets, cons, wts, repeats) -> dict:
     """The native kernel's search alone, and its bound pass over every leaf alone (µs per
     state, and the rate of its arithmetic: per leaf 6 m operations for the distance, 2 m
     for each output's e_i at the nearest point and 16 for its interval and axis terms),
-    with the leaves it bounds, refines and solves per state."""
+    with the leaves it bounds, refines and solves per state; and what the search's own
+    bounds (blocks, and the leaves of the blocks it opens) cost: the same search with each
+    bound computed twice, less the search (µs per state)."""
     S, m = states.shape
     n = targets.shape[1]
     search = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1))
     bounds = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1, bounds_only=True))
+    twice = jax.jit(lambda x, r: native.target_search(tree, x, r, cons, wts, 1, bounds_twice=True))
     counts = np.asarray(search(states, targets)[4]).mean(axis=0)
     bounds_us = 1e3 * median_ms(lambda: bounds(states, targets), repeats) / S
+    search_us = 1e3 * median_ms(lambda: search(states, targets), repeats) / S
+    twice_us = 1e3 * median_ms(lambda: twice(states, targets), repeats) / S
     ops_per_state = tree.num_leaves * (6 * m + n * (2 * m + 16))
-    return {"search_us_per_state": round(1e3 * median_ms(lambda: search(states, targets), repeats) / S, 2),
+    return {"search_us_per_state": round(search_us, 2),
+            "search_bounds_us_per_state": round(twice_us - search_us, 2),
             "bounds_us_per_state": round(bounds_us, 2), "bounds_ops_per_state": ops_per_state,
             "bounds_gops_achieved": round(ops_per_state / bounds_us / 1e3, 2),
             "leaves_bounded_mean": round(float(counts[0]), 2),

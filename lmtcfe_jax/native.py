@@ -92,7 +92,7 @@ def requirement_of(options: ExplainOptions) -> int:
 
 
 def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_explanations: int, *,
-                  requirement: int = NONE, bounds_only: bool = False):
+                  requirement: int = NONE, bounds_only: bool = False, bounds_twice: bool = False):
     """The exact search of S states x (S, m) with references r (S, n) (the targets, or
     in change mode the reference outputs): with the paper's objective (``requirement``
     :data:`NONE`), the hard band (:data:`BAND`: ``cons.band`` within the output bounds) or
@@ -102,8 +102,9 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
     explanation), whether any leaf's box is feasible (S,) bool, and per state (S, 4) int32
     the leaves bounded (those in the blocks of leaves opened), the leaves whose bound was
     refined at the box point nearest x, those refined again after coordinate descent, and
-    those solved. ``bounds_only``: bound every leaf and stop (no explanations;
-    benchmarks/breakdown.py times the bound pass so).
+    those solved. ``bounds_only``: bound every leaf and stop (no explanations);
+    ``bounds_twice``: the same search with each bound computed twice (the difference in
+    time is what the search's bounds cost). benchmarks/breakdown.py times the bounds so.
     Traceable: the kernel runs as an XLA FFI custom call."""
     S, m = x.shape
     n, k = r.shape[1], num_explanations
@@ -116,7 +117,7 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
         e_lower, e_upper = jnp.maximum(e_lower, -cons.band), jnp.minimum(e_upper, cons.band)
     elif requirement == CHANGE:
         e_lower, e_upper = change_intervals(cons.change_up, cons.change_down, e_lower, e_upper)
-    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, int(bounds_only), requirement,
+    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, 1 if bounds_only else 2 if bounds_twice else 0, requirement,
                         BAND_LP_PIVOTS_PER_VARIABLE * (n + m)], jnp.int32)
     reals = jnp.stack([jnp.asarray(wts.quadratic, jnp.float32), jnp.float32(BAND_LP_TOLERANCE),
                        jnp.float32(BAND_LP_PIVOT_TOLERANCE)])

@@ -94,6 +94,7 @@ def test_breakdown_counts_the_leaves_the_search_must_solve(tmp_path):
         kernel = r["native"]
         assert kernel["search_us_per_state"] > 0 and kernel["bounds_us_per_state"] > 0
         assert kernel["bounds_gops_achieved"] > 0 and kernel["bounds_ops_per_state"] > r["leaves"]
+        assert np.isfinite(kernel["search_bounds_us_per_state"])   # a difference of two timings: noisy at 64 states
         bounded, nearest, descent, solved = (kernel[f] for f in ("leaves_bounded_mean", "refined_at_nearest_point_mean",
                                                                   "refined_after_descent_mean", "solved_mean"))
         assert r["leaves"] >= bounded >= nearest >= solved >= 1

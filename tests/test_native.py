@@ -184,6 +184,22 @@ def test_a_states_result_depends_on_nothing_but_the_state():
     np.testing.assert_array_equal(np.asarray(again.x_cf), np.asarray(whole.x_cf))
 
 
+def test_bounds_computed_twice_change_nothing_but_the_time():
+    """breakdown.py's timing of the search's own bounds (the search with each computed
+    twice) runs the same search: the same results and counts."""
+    from lmtcfe_jax.problem import Constraints, Weights
+
+    tree, states, target = _docking_problem(64, seed=9)
+    m, n = states.shape[1], target.shape[1]
+    cons = Constraints(np.full(m, -np.inf, np.float32), np.full(m, np.inf, np.float32), np.full(n, -np.inf, np.float32),
+                       np.full(n, np.inf, np.float32), np.zeros(m, bool))
+    wts = Weights.of_scales(tree.feature_scale, tree.output_scale, np.float32(1.0), np.float32(0.0))
+    once = native.target_search(tree, states, target, cons, wts, 2)
+    twice = native.target_search(tree, states, target, cons, wts, 2, bounds_twice=True)
+    for a, b in zip(once, twice):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_open_input_bounds_and_vmap():
     tree, states, target = _docking_problem(64, seed=5)
     m = states.shape[1]

@@ -61,6 +61,7 @@ static inline v4d vabs(v4d a) { return (v4d)((v4i)a & (v4i){INT64_MAX, INT64_MAX
 #define MAX_N 32
 
 enum { NONE = 0, BAND = 1, CHANGE = 2 };
+enum { SEARCH = 0, EVERY_LEAF = 1, TWICE = 2 };   /* bounds_only */
 
 typedef struct {
     int S, m, n, L, k, max_steps;
@@ -101,7 +102,8 @@ typedef struct {
     uint8_t *any_feasible;              /* (S,) */
     int32_t *counts;                    /* (S, 4) leaves bounded; bounds refined at the nearest point, after descent;
                                            leaves solved */
-    int bounds_only;                    /* bound every leaf and stop (to time the bound pass) */
+    int bounds_only;                    /* EVERY_LEAF: bound every leaf and stop (to time the bound pass);
+                                           TWICE: search, each bound computed twice (to time the search's own) */
 } Search;
 
 /* Lower Cholesky factor of the f x f matrix a (row-major, stride f) in place, with the
@@ -996,7 +998,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
     counts[0] = counts[1] = counts[2] = counts[3] = 0;
     int feasible = 0, size = 0;
     double bound[LEAF_BLOCK];
-    if (s->bounds_only) {   /* every leaf's bound, as a search would open every block */
+    if (s->bounds_only == EVERY_LEAF) {   /* every leaf's bound, as a search would open every block */
         for (int b = 0; b < B; b++) {
             leaf_bounds(s, x, r, e_lower, e_upper, b, bound, NULL);
             for (int t = 0; t < LEAF_BLOCK; t++) feasible |= bound[t] < INFINITY;
@@ -1006,6 +1008,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
         return;
     }
     block_bounds(s, x, r, e_lower, e_upper, w->block_bound, w->block_missed);
+    if (s->bounds_only == TWICE) block_bounds(s, x, r, e_lower, e_upper, w->block_bound, w->block_missed);
     for (int b = 0; b < B; b++)
         if (w->block_bound[b] < INFINITY) w->heap[size++] = (Entry){w->block_bound[b] * SLACK, L + b};
     for (int i = size / 2 - 1; i >= 0; i--) sift_down(w->heap, size, i);
@@ -1016,6 +1019,7 @@ static void search_state(const Search *s, int state, Scratch *w) {
             const int b = top.leaf - L;
             heap_pop(w->heap, &size);
             leaf_bounds(s, x, r, e_lower, e_upper, b, bound, w->e_near);
+            if (s->bounds_only == TWICE) leaf_bounds(s, x, r, e_lower, e_upper, b, bound, w->e_near);
             for (int t = 0; t < LEAF_BLOCK && b * LEAF_BLOCK + t < L; t++) {
                 counts[0]++;
                 feasible |= bound[t] < INFINITY;
@@ -1230,10 +1234,10 @@ int lmtcfe_target_search(int S, int m, int n, int L, int k, int max_steps, int t
    error bounds), (S, 2n) (minimal change's intervals) or unread (NONE), lower, upper (L, m)
    float32, leaf_ok (L,) uint8, coef (L, n, m), intercept (L, n), w (m,), v (n,),
    change_tol (m,) float32, immutable (m,) uint8, float32 (3,) beta, the LP's tolerance and
-   pivot tolerance, and int32 (6,) k, max_steps, threads, bounds_only, the requirement (NONE,
-   BAND, CHANGE), the LP's most pivots. Results: x_cf (S, k, m)
-   float32, leaf (S, k) int32, J (S, k) float32, any_feasible (S,) uint8, counts (S, 4)
-   int32. */
+   pivot tolerance, and int32 (6,) k, max_steps, threads, bounds_only (SEARCH, EVERY_LEAF,
+   TWICE), the requirement (NONE, BAND, CHANGE), the LP's most pivots. Results: x_cf
+   (S, k, m) float32, leaf (S, k) int32, J (S, k) float32, any_feasible (S,) uint8, counts
+   (S, 4) int32. */
 static void *buffer_data(void *const *list, int i) { return ((const XLA_FFI_Buffer *)list[i])->data; }
 static int64_t buffer_dim(void *const *list, int i, int axis) { return ((const XLA_FFI_Buffer *)list[i])->dims[axis]; }
 
