@@ -11,11 +11,15 @@ over (4,096 states, 312 leaves, 6 features) took 12.6 ms against 1.7 ms (docs/pe
 a top-level program only, so a call traced inside another program (your ``jax.jit`` around
 :func:`lmtcfe_jax.explain`) compiles with that program's options: pass
 ``compiler_options=lmtcfe_jax.COMPILER_OPTIONS`` to your ``jax.jit`` for the same speed.
+On jax 0.10.2 pass them for correct results too: its XLA:CPU computes some small
+reductions wrongly in YNNPACK fusions (jax-ml/jax#39103; the hard band's pure-JAX search in
+a plain ``jax.jit`` returned wrong optima), and a library program traced there warns so.
 """
 
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +28,7 @@ from jax._src.core import trace_state_clean   # jax's own test for "outside any 
 # An empty list of YNNPACK fusion types: none (the option exists on every jax the package
 # allows, 0.9.2 to 0.12).
 COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+MISCOMPILING_JAX = "0.10.2"   # jax-ml/jax#39103: wrong reductions in YNNPACK fusions (0.10.1, 0.12 compute them right)
 
 
 def jit(fun=None, **kwargs):
@@ -36,7 +41,15 @@ def jit(fun=None, **kwargs):
 
     @functools.wraps(fun)
     def call(*args, **kw):
-        return (own_program if trace_state_clean() else traced)(*args, **kw)
+        if trace_state_clean():
+            return own_program(*args, **kw)
+        if jax.__version__ == MISCOMPILING_JAX and jax.default_backend() == "cpu":
+            warnings.warn(f"jax {MISCOMPILING_JAX} on CPU computes some reductions wrongly in programs compiled with "
+                          "YNNPACK fusions (jax-ml/jax#39103), which lmtcfe_jax's programs turn off only when called "
+                          "on their own: give your jax.jit compiler_options=lmtcfe_jax.COMPILER_OPTIONS (under vmap "
+                          "or grad, wrap them in such a jax.jit; a traced program cannot see them: if you did, "
+                          "ignore this), or use another jax", RuntimeWarning, stacklevel=2)
+        return traced(*args, **kw)
 
     return call
 

@@ -46,10 +46,14 @@ def test_static_arguments_pass_through():
 
 
 def test_explain_inside_a_users_jit_equals_explain_on_its_own():
-    """A user's jax.jit compiles with YNNPACK fusions (no COMPILER_OPTIONS): the hard band's
-    pure-JAX search there gives explain()'s own optima. On jax 0.10.2 (excluded by the
-    package) 294 of these 512 states got others: its XLA:CPU miscomputed the leaves' sums."""
+    """The hard band's pure-JAX search inside a user's jax.jit gives explain()'s own optima:
+    with the library's compiler options on jax 0.10.2 (which warns without them: there 294
+    of these 512 states got others, its XLA:CPU miscomputing the leaves' sums in YNNPACK
+    fusions), and without them on the other versions."""
+    import pytest
+
     from lmtcfe_jax import explain, policies
+    from lmtcfe_jax.compilation import MISCOMPILING_JAX
     from lmtcfe_jax.solve import SolverOptions
     from conftest import random_states
 
@@ -59,7 +63,13 @@ def test_explain_inside_a_users_jit_equals_explain_on_its_own():
     target = (y + np.random.default_rng(0).normal(size=y.shape) * np.asarray(tree.output_scale)).astype(np.float32)
     kwargs = dict(mode="target", target_band=True, target_tolerance=0.2, solver=SolverOptions(native=False))
     alone = explain(tree, states, target=target, **kwargs)
-    inside = jax.jit(lambda s, t: explain(tree, s, target=t, **kwargs))(states, target)
+    users = lambda s, t: explain(tree, s, target=t, **kwargs)
+    if jax.__version__ == MISCOMPILING_JAX:
+        with pytest.warns(RuntimeWarning, match="jax-ml/jax#39103"):
+            jax.jit(users).lower(states, target)
+        inside = jax.jit(users, compiler_options=COMPILER_OPTIONS)(states, target)
+    else:
+        inside = jax.jit(users)(states, target)
     assert np.isfinite(np.asarray(alone.objective[:, 0])).mean() > 0.5
     np.testing.assert_allclose(np.asarray(inside.objective), np.asarray(alone.objective), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(inside.status), np.asarray(alone.status))
