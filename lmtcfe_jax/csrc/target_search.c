@@ -564,25 +564,33 @@ static void one_output_minimiser(const Search *s, const LeafProblem *p, double *
     }
 }
 
-/* The band: the least weighted L1 cost, beyond the box point nearest x (d0), of moving
-   g = g0 + c . (d - d0) into [lo, hi] within the box: a fractional knapsack, the
-   coordinates in order of price w_j / |c_j| (as lmtcfe_jax.minimal_change.knapsack_costs);
-   +inf where the box has not the room. */
-static double knapsack_cost(const Search *s, const double *c, double g0, double lo, double hi, const double *d0,
-                            const double *dl, const double *du) {
-    const int m = s->m;
-    if (!(lo <= hi)) return INFINITY;
+/* The fractional knapsack of moving g = g0 + c . (d - d0) into [lo, hi] within the box
+   from the box point nearest x (d0): each coordinate's coefficient signed towards the
+   interval (toward, unless NULL), its room in units of g and its price w_j / |c_j| (0
+   without room), (m,) each; returns the shortfall at d0 (0 where g0 meets the interval). */
+static double knapsack_setup(const Search *s, const double *c, double g0, double lo, double hi, const LeafProblem *p,
+                             double *toward, double *room, double *price) {
     const int down = g0 > hi;
-    const double shortfall = g0 < lo ? lo - g0 : down ? g0 - hi : 0.0;
-    if (!(shortfall > 0)) return 0.0;
-    double price[MAX_M], room[MAX_M], total = 0;
-    for (int j = 0; j < m; j++) {
-        double cj = down ? -c[j] : c[j];
-        double reach = cj > 0 ? du[j] - d0[j] : cj < 0 ? d0[j] - dl[j] : 0.0;
+    for (int j = 0; j < s->m; j++) {
+        const double cj = down ? -c[j] : c[j];
+        double reach = cj > 0 ? p->du[j] - p->d0[j] : cj < 0 ? p->d0[j] - p->dl[j] : 0.0;
         room[j] = fabs(cj) * reach;
         price[j] = room[j] > 0 ? s->w[j] / fabs(cj) : 0.0;
-        total += room[j];
+        if (toward) toward[j] = cj;
     }
+    return g0 < lo ? lo - g0 : down ? g0 - hi : 0.0;
+}
+
+/* The least weighted L1 cost, beyond d0, of moving g into [lo, hi] within the box: the
+   coordinates in order of price (as lmtcfe_jax.minimal_change.knapsack_costs); +inf where
+   the box has not the room. */
+static double knapsack_cost(const Search *s, const double *c, double g0, double lo, double hi, const LeafProblem *p) {
+    const int m = s->m;
+    if (!(lo <= hi)) return INFINITY;
+    if (lo <= g0 && g0 <= hi) return 0.0;
+    double price[MAX_M], room[MAX_M], total = 0;
+    const double shortfall = knapsack_setup(s, c, g0, lo, hi, p, NULL, room, price);
+    for (int j = 0; j < m; j++) total += room[j];
     if (total < shortfall * (1 - 1e-9)) return INFINITY;   /* (a relative slack: the LP decides the edge) */
     int count = sort_by_price(price, room, m);
     double filled = 0, extra = 0;
@@ -598,16 +606,12 @@ static double knapsack_cost(const Search *s, const double *c, double g0, double 
 static void knapsack_move(const Search *s, const double *c, double g0, double lo, double hi, const LeafProblem *p,
                           double *d) {
     const int m = s->m;
-    const int down = g0 > hi;
-    const double shortfall = g0 < lo ? lo - g0 : down ? g0 - hi : 0.0;
-    double price[MAX_M];
+    double toward[MAX_M], price[MAX_M], room[MAX_M];
+    const double shortfall = knapsack_setup(s, c, g0, lo, hi, p, toward, room, price);
     int order[MAX_M], count = 0;
     for (int j = 0; j < m; j++) {
         d[j] = p->d0[j];
-        double cj = down ? -c[j] : c[j];
-        double reach = cj > 0 ? p->du[j] - p->d0[j] : cj < 0 ? p->d0[j] - p->dl[j] : 0.0;
-        if (!(fabs(cj) * reach > 0)) continue;
-        price[j] = s->w[j] / fabs(cj);
+        if (!(room[j] > 0)) continue;
         int a = count++;   /* insertion by price: called once per explanation */
         while (a > 0 && price[order[a - 1]] > price[j]) { order[a] = order[a - 1]; a--; }
         order[a] = j;
@@ -615,9 +619,8 @@ static void knapsack_move(const Search *s, const double *c, double g0, double lo
     double filled = 0;
     for (int a = 0; a < count && filled < shortfall; a++) {
         const int j = order[a];
-        double cj = down ? -c[j] : c[j], reach = cj > 0 ? p->du[j] - p->d0[j] : p->d0[j] - p->dl[j];
-        double used = MIN(shortfall - filled, fabs(cj) * reach);
-        d[j] = MIN(MAX(p->d0[j] + (cj > 0 ? 1 : -1) * used / fabs(cj), p->dl[j]), p->du[j]);
+        double used = MIN(shortfall - filled, room[j]);
+        d[j] = MIN(MAX(p->d0[j] + (toward[j] > 0 ? 1 : -1) * used / fabs(toward[j]), p->dl[j]), p->du[j]);
         filled += used;
     }
 }
@@ -639,7 +642,7 @@ static double change_optimum(const Search *s, const LeafProblem *p, int leaf, co
         if (shortfall > 0 && !(distance + shortfall * unit_price[(size_t)i * LEAF_BLOCK] < MIN(best, enough))) continue;
         double c[MAX_M];
         for (int j = 0; j < m; j++) c[j] = p->coef[i * m + j];
-        double cost = distance + knapsack_cost(s, c, g, lo[q], hi[q], p->d0, p->dl, p->du);
+        double cost = distance + knapsack_cost(s, c, g, lo[q], hi[q], p);
         if (cost < best) { best = cost; *ask = q; }
     }
     return best;
@@ -663,11 +666,11 @@ static double band_relaxation(const Search *s, const LeafProblem *p, const doubl
         for (int j = 0; j < m; j++) combined[j] += u * p->coef[i * m + j];
     }
     double bound = distance;
-    if (n > 1) bound += knapsack_cost(s, combined, g_combined, edge, INFINITY, d0, p->dl, p->du);
+    if (n > 1) bound += knapsack_cost(s, combined, g_combined, edge, INFINITY, p);
     for (int i = 0; i < n && bound < enough; i++) {
         double c[MAX_M];
         for (int j = 0; j < m; j++) c[j] = p->coef[i * m + j];
-        bound = MAX(bound, distance + knapsack_cost(s, c, g[i], e_lower[i], e_upper[i], d0, p->dl, p->du));
+        bound = MAX(bound, distance + knapsack_cost(s, c, g[i], e_lower[i], e_upper[i], p));
     }
     return bound;
 }
