@@ -81,7 +81,8 @@ def applies(options: ExplainOptions, tree: FlatTree) -> bool:
     """Whether explain() runs its search in the native kernel with these options."""
     return (available() and options.solver.native and jax.default_backend() == "cpu"
             and not options.sparse and options.feasibility is None
-            and (options.mode == "change" or options.mode == "target" and (options.target_band or not options.output_bounded))
+            and (options.mode == "change"
+                 or options.mode == "target" and (options.target_band or not options.output_bounded))
             and options.num_candidates == tree.num_leaves and options.num_explanations <= MAX_EXPLANATIONS
             and tree.num_features <= MAX_FEATURES and tree.num_outputs <= MAX_OUTPUTS)
 
@@ -117,7 +118,8 @@ def target_search(tree: FlatTree, x, r, cons: Constraints, wts: Weights, num_exp
         e_lower, e_upper = jnp.maximum(e_lower, -cons.band), jnp.minimum(e_upper, cons.band)
     elif requirement == CHANGE:
         e_lower, e_upper = change_intervals(cons.change_up, cons.change_down, e_lower, e_upper)
-    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, 1 if bounds_only else 2 if bounds_twice else 0, requirement,
+    bounds = 1 if bounds_only else 2 if bounds_twice else 0   # the C enum: EVERY_LEAF, TWICE, SEARCH
+    params = jnp.array([k, MAX_STEPS_PER_FEATURE * m, threads, bounds, requirement,
                         BAND_LP_PIVOTS_PER_VARIABLE * (n + m)], jnp.int32)
     reals = jnp.stack([jnp.asarray(wts.quadratic, jnp.float32), jnp.float32(BAND_LP_TOLERANCE),
                        jnp.float32(BAND_LP_PIVOT_TOLERANCE)])
